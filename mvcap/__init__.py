@@ -1,0 +1,8 @@
+"""mvcap: articulated hand motion capture from a calibrated multi-camera rig."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("mvcap")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"
