@@ -201,32 +201,54 @@ class Camera:
             xy = xc[..., :2] / np.where(z > 0, z, np.nan)[..., None]
         return self.normalized_to_pixels(xy, distort=distort)
 
-    def undistort_points(self, pixels: np.ndarray) -> np.ndarray:
+    def pixels_to_normalized(self, pixels: np.ndarray) -> np.ndarray:
+        """Apply ``K^-1`` (no undistortion): pixels, shape (..., 2) -> distorted normalised, shape (..., 2)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        K = self.K
+        y = (pixels[..., 1] - K[1, 2]) / K[1, 1]
+        x = (pixels[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        return np.stack([x, y], axis=-1)
+
+    def undistort_points(self, pixels: np.ndarray, iterations: int = 20) -> np.ndarray:
         """Remove lens distortion: pixels of the recorded image -> normalised coordinates.
 
         Parameters
         ----------
         pixels : array, shape (..., 2)
             Pixel coordinates in the distorted image; NaN rows stay NaN.
+        iterations : int
+            Maximum Newton iterations (it stops earlier once converged).
 
         Returns
         -------
         xy : array, shape (..., 2)
             Normalised image coordinates ``(x/z, y/z)`` in the camera frame.
+
+        Notes
+        -----
+        Newton's method on ``distort(xy) = observed`` with a finite-difference 2x2 Jacobian, vectorised
+        over all points. OpenCV's ``undistortPoints`` uses a fixed-point iteration that leaves errors of
+        a pixel and more near the corners of strongly distorted lenses; this converges to ~1e-12 px.
         """
-        pixels = np.asarray(pixels, dtype=np.float64)
-        flat = pixels.reshape(-1, 2)
-        out = np.full_like(flat, np.nan)
-        valid = np.all(np.isfinite(flat), axis=1)
-        if valid.any():
-            # The iterative variant with a tight criterion: OpenCV's default 5 iterations leave
-            # errors of a pixel and more near the corners of strongly distorted lenses.
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-            undistorted = cv2.undistortPointsIter(
-                flat[valid].reshape(-1, 1, 2), self.K, self.dist8, None, None, criteria
-            )
-            out[valid] = undistorted.reshape(-1, 2)
-        return out.reshape(pixels.shape)
+        target = self.pixels_to_normalized(pixels)
+        xy = target.copy()
+        step = 1e-7
+        dx, dy = np.array([step, 0.0]), np.array([0.0, step])
+        active = np.all(np.isfinite(xy), axis=-1)
+        for _ in range(iterations):
+            residual = self.distort_normalized(xy) - target
+            active &= np.max(np.abs(residual), axis=-1) > 1e-15
+            if not active.any():
+                break
+            jx = (self.distort_normalized(xy + dx) - self.distort_normalized(xy - dx)) / (2 * step)
+            jy = (self.distort_normalized(xy + dy) - self.distort_normalized(xy - dy)) / (2 * step)
+            det = jx[..., 0] * jy[..., 1] - jy[..., 0] * jx[..., 1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ux = (jy[..., 1] * residual[..., 0] - jy[..., 0] * residual[..., 1]) / det
+                uy = (jx[..., 0] * residual[..., 1] - jx[..., 1] * residual[..., 0]) / det
+            update = np.stack([ux, uy], axis=-1)
+            xy = np.where(active[..., None] & np.isfinite(update), xy - update, xy)
+        return xy
 
     def replace(self, **changes: object) -> Camera:
         """A copy with some fields changed (e.g. ``camera.replace(R=R2, t=t2)``)."""

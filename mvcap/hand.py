@@ -302,7 +302,12 @@ class HandModel:
         )
 
 
-def finger_forward_kinematics(model: HandModel, angles: np.ndarray, fingers: np.ndarray | None = None) -> np.ndarray:
+def finger_forward_kinematics(
+    model: HandModel,
+    angles: np.ndarray,
+    fingers: np.ndarray | None = None,
+    dtype: type[np.floating] = np.float64,
+) -> np.ndarray:
     """Palm-frame positions of the moving keypoints of fingers, vectorised over any leading axes.
 
     Parameters
@@ -312,6 +317,9 @@ def finger_forward_kinematics(model: HandModel, angles: np.ndarray, fingers: np.
         ``[base flex, base abd, middle flex, distal flex]`` of each finger (radians), F fingers.
     fingers : array of int, shape (F,), optional
         Which fingers (0 = thumb .. 4 = pinky) the F rows are; all five by default.
+    dtype : numpy float type
+        Precision of the computation. ``np.float32`` is ~3x faster (SIMD trigonometry) with position
+        errors of a few nanometres, ample for a GA population; the default is float64.
 
     Returns
     -------
@@ -325,23 +333,30 @@ def finger_forward_kinematics(model: HandModel, angles: np.ndarray, fingers: np.
     abduction, which is what makes a population of 10^4 candidates cost well under a millisecond.
     """
     fingers = np.arange(5) if fingers is None else np.asarray(fingers)
-    angles = np.asarray(angles, dtype=np.float64)
-    base = model.palm[[1, 2, 3, 4, 5]][fingers]  # (F, 3) base joints: thumb_cmc, *_mcp
-    rotations = model.base_rotations[fingers]  # (F, 3, 3)
-    lengths = model.segments[fingers]  # (F, 3)
+    base = model.palm[1:][fingers].astype(dtype)  # (F, 3) base joints: thumb_cmc, index_mcp, ..., pinky_mcp
+    rotations = model.base_rotations[fingers].astype(dtype)  # (F, 3, 3)
+    lengths = model.segments[fingers].astype(dtype)  # (F, 3)
 
-    abduction = angles[..., 1] * _ABDUCTION_SIGN[fingers]
-    ca, sa = np.cos(abduction)[..., None], np.sin(abduction)[..., None]
-    # Segment direction at zero flexion and the direction flexion bends away from, (..., F, 3).
-    along = ca * rotations[:, :, 0] + sa * rotations[:, :, 1]
-    dorsal = np.broadcast_to(rotations[:, :, 2], along.shape)
-
-    flexion = np.cumsum(angles[..., [0, 2, 3]], axis=-1)  # (..., F, 3) cumulative flexion
-    cf, sf = np.cos(flexion)[..., None], np.sin(flexion)[..., None]
-    directions = cf * along[..., None, :] - sf * dorsal[..., None, :]  # (..., F, 3, 3)
-    points = base[:, None, :] + np.cumsum(lengths[..., None] * directions, axis=-2)
+    # Angle-major copy, (4, ..., F): every later operation then runs on contiguous planes, one
+    # coordinate at a time, which is ~3x faster than broadcasting over short (..., 3) rows.
+    cumulative = np.moveaxis(np.asarray(angles), -1, 0).astype(dtype)  # a copy
+    cumulative[1] *= _ABDUCTION_SIGN[fingers].astype(dtype)
+    cumulative[2] += cumulative[0]
+    cumulative[3] += cumulative[2]
+    cos, sin = np.cos(cumulative), np.sin(cumulative)
+    # In the finger's plane, keypoint k = base + a_k * along - b_k * dorsal, with a_k (b_k) the sums of
+    # length * cos (sin) of the cumulative flexion up to segment k.
+    along = [cos[1] * rotations[:, c, 0] + sin[1] * rotations[:, c, 1] for c in range(3)]
+    points = np.empty(cos.shape[1:] + (3, 3), dtype=dtype)
+    a = np.zeros(cos.shape[1:], dtype=dtype)
+    b = np.zeros(cos.shape[1:], dtype=dtype)
+    for k, angle in enumerate((0, 2, 3)):
+        a += lengths[:, k] * cos[angle]
+        b += lengths[:, k] * sin[angle]
+        for c in range(3):
+            points[..., k, c] = base[:, c] + a * along[c] - b * rotations[:, c, 2]
     if model.side == "left":
-        points = points * np.array([1.0, -1.0, 1.0])
+        points[..., 1] *= -1.0
     return points
 
 

@@ -29,7 +29,7 @@ def progress(items: Iterable[T], total: int | None, description: str) -> Iterato
         return
     step = max(1, (total or 0) // 10)
     count = 0
-    for count, item in enumerate(items, start=1):  # noqa: B007  (count is read after the loop)
+    for count, item in enumerate(items, start=1):
         yield item
         if total and count % step == 0 and count < total:
             log.info("%s: %d/%d (%d%%)", description, count, total, 100 * count // total)
