@@ -137,7 +137,7 @@ def test_yaml_round_trip_is_exact(tmp_path: Path):
 
 def test_yaml_errors_name_the_file(tmp_path: Path):
     missing = tmp_path / "nope.yaml"
-    with pytest.raises(CalibrationError, match="nope.yaml"):
+    with pytest.raises(CalibrationError, match=r"nope\.yaml"):
         load_rig(missing)
     bad = tmp_path / "bad.yaml"
     bad.write_text("cameras: [unclosed\n")

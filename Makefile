@@ -1,0 +1,32 @@
+# The two commands a newcomer runs on a fresh clone (README.md):
+#   make demo   create .venv, install mvcap, run the main job on the bundled sample
+#   make test   install the test extras and run the test suite (what .ci/run runs)
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: demo test lint clean
+
+$(BIN)/mvcap: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(VENV)/.test-extras: $(BIN)/mvcap
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@
+
+demo: $(BIN)/mvcap
+	$(BIN)/mvcap info sample_logs/demo.mcap
+	@# Re-simulate the bundled sample from its documented command line and check it is bit-identical.
+	$(BIN)/mvcap simulate -o runs/demo/resimulated.mcap --frames 360 --fps 30 --seed 0 --images \
+		--rig calib/sample_rig_truth.yaml
+	cmp runs/demo/resimulated.mcap sample_logs/demo.mcap && echo "demo: re-simulated session is bit-identical"
+
+test: $(VENV)/.test-extras
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf runs .pytest_cache .ruff_cache

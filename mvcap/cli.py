@@ -1,0 +1,211 @@
+"""The ``mvcap`` command line: a thin layer over the Python API.
+
+Every subcommand parses its options, calls one API function and prints its summary. User mistakes
+(bad files, bad values) surface as :class:`mvcap.errors.MvcapError` and become one line on stderr
+with exit code 2; an interrupt exits with 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from mvcap import __version__
+from mvcap.errors import MvcapError
+
+log = logging.getLogger("mvcap.cli")
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _log_path_beside(output: Path) -> Path:
+    return output.with_name(output.stem + ".log") if output.suffix else output / "mvcap.log"
+
+
+def _load_calib(path: Path | None):
+    if path is None:
+        return None
+    from mvcap.camera import load_rig
+
+    return load_rig(path)
+
+
+# --------------------------------------------------------------------------------------------------
+# mvcap simulate
+
+
+def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
+    from mvcap.simulate import SimulationConfig
+
+    defaults = SimulationConfig()
+    parser = subparsers.add_parser(
+        "simulate",
+        help="write a simulated session (keypoints, optional images, ground truth)",
+        description="Simulate a multi-camera hand recording with ground truth and write it as a session MCAP.",
+    )
+    parser.add_argument("-o", "--output", type=Path, required=True, help="session file to write (.mcap)")
+    parser.add_argument("--cameras", type=int,
+                        help=f"number of cameras (default {defaults.n_cameras}, or the --rig's)")
+    parser.add_argument("--frames", type=int, default=defaults.n_frames, help="number of frames (default %(default)s)")
+    parser.add_argument("--fps", type=float, default=defaults.fps, help="frame rate (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="random seed (default %(default)s)")
+    parser.add_argument("--noise-px", type=float, default=defaults.noise_px, help="2D noise sigma (%(default)s px)")
+    parser.add_argument("--outlier-fraction", type=float, default=defaults.outlier_fraction,
+                        help="fraction of detections that are gross outliers (default %(default)s)")
+    parser.add_argument("--dropout", type=float, default=defaults.dropout,
+                        help="fraction of keypoints randomly missing (default %(default)s)")
+    parser.add_argument("--no-occlusion", action="store_true", help="do not hide keypoints occluded by the palm")
+    parser.add_argument("--jitter-ms", type=float, default=defaults.jitter_ms,
+                        help="per-camera capture-time jitter sigma, ms (default %(default)s)")
+    parser.add_argument("--motion", choices=("mixed", "smooth", "hard"), default=defaults.motion,
+                        help="motion schedule (default %(default)s)")
+    parser.add_argument("--images", action="store_true", help="also render camera images (JPEG)")
+    parser.add_argument("--image-quality", type=int, default=defaults.image_quality,
+                        help="JPEG quality 1-100 (default %(default)s)")
+    parser.add_argument("--hand-scale", type=float, default=defaults.hand_scale,
+                        help="hand size relative to the generic adult model (default %(default)s)")
+    parser.add_argument("--side", choices=("right", "left"), default=defaults.side, help="which hand")
+    parser.add_argument("--rig", type=Path, help="calibration YAML of the rig to simulate (default: generated)")
+    parser.set_defaults(handler=_run_simulate)
+
+
+def _run_simulate(args: argparse.Namespace) -> int:
+    from mvcap.progress import log_to_file
+    from mvcap.simulate import SimulationConfig, simulate_session
+
+    rig = _load_calib(args.rig)
+    if rig is not None and args.cameras is not None and args.cameras != len(rig):
+        raise MvcapError(f"--cameras {args.cameras} contradicts --rig {args.rig}, which has {len(rig)} cameras")
+    config = SimulationConfig(
+        n_cameras=len(rig) if rig is not None else args.cameras or SimulationConfig().n_cameras,
+        n_frames=args.frames,
+        fps=args.fps,
+        seed=args.seed,
+        noise_px=args.noise_px,
+        outlier_fraction=args.outlier_fraction,
+        dropout=args.dropout,
+        occlusion=not args.no_occlusion,
+        jitter_ms=args.jitter_ms,
+        motion=args.motion,
+        images=args.images,
+        image_quality=args.image_quality,
+        hand_scale=args.hand_scale,
+        side=args.side,
+    )
+    with log_to_file(_log_path_beside(args.output)):
+        log.info("mvcap %s simulate -> %s", __version__, args.output)
+        summary = simulate_session(args.output, config, rig=rig)
+    print(summary)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# mvcap simulate-boards
+
+
+def _add_simulate_boards(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "simulate-boards",
+        help="render calibration-board images as each camera of a rig would see them",
+        description="Render ChArUco/chessboard images for every camera of a rig (input of `mvcap calibrate`).",
+    )
+    parser.add_argument("output", type=Path, help="folder to write (board.yaml, <cam>/NNNNNN.jpg, truth.yaml)")
+    parser.add_argument("--rig", type=Path, required=True, help="calibration YAML of the rig to render")
+    parser.add_argument("--board", type=Path, help="board.yaml (default: the sample ChArUco board)")
+    parser.add_argument("--poses", type=int, default=30, help="number of board poses (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    parser.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma in grey levels (%(default)s)")
+    parser.add_argument("--blur", type=float, default=0.8, help="optical blur sigma, px (default %(default)s)")
+    parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default %(default)s)")
+    parser.set_defaults(handler=_run_simulate_boards)
+
+
+def _run_simulate_boards(args: argparse.Namespace) -> int:
+    from mvcap.board import SAMPLE_BOARD, load_board
+    from mvcap.board_render import render_boards
+    from mvcap.progress import log_to_file
+
+    rig = _load_calib(args.rig)
+    board = load_board(args.board) if args.board else SAMPLE_BOARD
+    with log_to_file(args.output.with_name(args.output.name + ".log")):
+        log.info("mvcap %s simulate-boards -> %s", __version__, args.output)
+        summary = render_boards(
+            args.output, rig, board, n_poses=args.poses, seed=args.seed,
+            noise_sigma=args.noise, blur_sigma=args.blur, quality=args.quality,
+        )
+    print(summary)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# mvcap info
+
+
+def _add_info(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "info",
+        help="describe a session file: cameras, frames, topics, detection coverage, ground truth",
+        description="Describe a recorded session MCAP.",
+    )
+    parser.add_argument("session", type=Path, help="session file (.mcap)")
+    parser.add_argument("--calib", type=Path, help="calibration YAML overriding the session's")
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    parser.set_defaults(handler=_run_info)
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    from mvcap.session import format_info, session_info
+
+    info = session_info(args.session, calib=_load_calib(args.calib))
+    print(json.dumps(info.to_dict(), indent=2) if args.json else format_info(info))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mvcap",
+        description="Articulated hand motion capture from a calibrated multi-camera rig.",
+    )
+    parser.add_argument("--version", action="version", version=f"mvcap {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only on stderr")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in (_add_simulate, _add_simulate_boards, _add_info):
+        add(subparsers)
+    return parser
+
+
+def _configure_console_logging(verbose: bool, quiet: bool) -> None:
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    handler.setLevel(level)
+    root = logging.getLogger("mvcap")
+    root.addHandler(handler)
+    root.setLevel(min(level, logging.INFO))  # the run's log file always gets INFO
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mvcap`` console script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    _configure_console_logging(args.verbose, args.quiet)
+    handler: Handler = args.handler
+    try:
+        return handler(args)
+    except MvcapError as exc:
+        print(f"mvcap: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mvcap: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
