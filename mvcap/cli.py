@@ -121,6 +121,15 @@ def _add_simulate_boards(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma in grey levels (%(default)s)")
     parser.add_argument("--blur", type=float, default=0.8, help="optical blur sigma, px (default %(default)s)")
     parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default %(default)s)")
+    parser.add_argument("--format", choices=("jpg", "png"), default="jpg", help="image format (default %(default)s)")
+    parser.add_argument("--invert", action="store_true", help="render the board white-on-black")
+    parser.add_argument("--mirror", action="store_true", help="render mirrored views")
+    parser.add_argument("--min-visible", type=float,
+                        help="fraction of the board's corners a view must show (default: all for a chessboard, "
+                        "half for ChArUco)")
+    parser.add_argument("--max-tilt", type=float, default=50.0,
+                        help="largest board tilt from facing the cameras, degrees (default %(default)s)")
+    parser.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty OUTPUT")
     parser.set_defaults(handler=_run_simulate_boards)
 
 
@@ -135,7 +144,9 @@ def _run_simulate_boards(args: argparse.Namespace) -> int:
         log.info("mvcap %s simulate-boards -> %s", __version__, args.output)
         summary = render_boards(
             args.output, rig, board, n_poses=args.poses, seed=args.seed,
-            noise_sigma=args.noise, blur_sigma=args.blur, quality=args.quality,
+            noise_sigma=args.noise, blur_sigma=args.blur, image_format=args.format, quality=args.quality,
+            invert=args.invert, mirror=args.mirror, min_visible_fraction=args.min_visible,
+            max_tilt_deg=args.max_tilt, rig_source=str(args.rig), overwrite=args.overwrite,
         )
     print(summary)
     return 0
