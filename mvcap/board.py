@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 from mvcap.errors import MvcapError
-from mvcap.files import atomic_write_text
+from mvcap.files import atomic_write_text, read_yaml
 
 __all__ = [
     "BOARD_TYPES",
@@ -404,17 +404,7 @@ def load_board(path: str | Path) -> Board:
     BoardError
         The file is missing, not YAML, or describes an impossible board (the message names the file).
     """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise BoardError(f"{path}: cannot read board definition ({exc.strerror or exc})") from exc
-    except UnicodeDecodeError as exc:
-        raise BoardError(f"{path}: not a UTF-8 text file") from exc
-    try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise BoardError(f"{path}: not valid YAML ({exc.__class__.__name__})") from exc
+    document = read_yaml(path, "board definition", BoardError)
     return board_from_dict(document, source=str(path))
 
 

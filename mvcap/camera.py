@@ -43,7 +43,7 @@ import numpy as np
 import yaml
 
 from mvcap.errors import MvcapError
-from mvcap.files import atomic_write_text
+from mvcap.files import atomic_write_text, read_yaml
 
 __all__ = [
     "UNIT_SCALES",
@@ -400,15 +400,7 @@ def load_rig(path: str | Path) -> Rig:
     CalibrationError
         The file is missing, not YAML, or describes invalid cameras (the message names the file).
     """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read calibration ({exc.strerror or exc})") from exc
-    try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise CalibrationError(f"{path}: not valid YAML ({exc.__class__.__name__})") from exc
+    document = read_yaml(path, "calibration", CalibrationError)
     return rig_from_dict(document, source=str(path))
 
 

@@ -8,7 +8,11 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text"]
+import yaml
+
+from mvcap.errors import MvcapError
+
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "read_yaml"]
 
 
 @contextlib.contextmanager
@@ -47,3 +51,21 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def read_yaml(path: str | Path, what: str, error: type[MvcapError] = MvcapError) -> object:
+    """Read a YAML file safely (``yaml.safe_load``), raising ``error`` with one line naming the file.
+
+    ``what`` names the content for the message, e.g. ``"calibration"``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what} ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not a UTF-8 text file") from exc
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({exc.__class__.__name__})") from exc
