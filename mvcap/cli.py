@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -177,6 +178,101 @@ def _run_info(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
+# mvcap process
+
+
+def _add_process(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "process",
+        help="run the hand-capture pipeline over recorded sessions",
+        description="Run a pipeline (default pipelines/hand_multicam.yaml) over one or more sessions; each gets a "
+        "run folder with run.mcap, hand.csv, run.log and manifest.yaml.",
+    )
+    parser.add_argument("sessions", type=Path, nargs="+", help="session files (.mcap) or folders of them")
+    parser.add_argument("-o", "--output", type=Path,
+                        help="run folder (one session; default runs/<session-name>) or parent folder (several)")
+    parser.add_argument("--pipeline", type=Path, help="pipeline YAML (default pipelines/hand_multicam.yaml)")
+    parser.add_argument("--calib", type=Path, help="calibration YAML overriding the sessions'")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                        help="override a stage parameter (repeatable), e.g. --set ik.max_nfev=50")
+    parser.add_argument("-j", "--jobs", type=int, default=1, help="sessions processed in parallel (default 1)")
+    parser.add_argument("--force", action="store_true", help="re-run sessions whose run is up to date")
+    parser.set_defaults(handler=_run_process)
+
+
+def _session_files(paths: Sequence[Path]) -> list[Path]:
+    files: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            found = sorted(path.glob("*.mcap"))
+            if not found:
+                raise MvcapError(f"{path}: folder holds no .mcap sessions")
+            files += found
+        else:
+            files.append(path)
+    return files
+
+
+def _process_one(session: Path, run_dir: Path | None, pipeline, calib_path: Path | None, force: bool,
+                 show_progress: bool):
+    from mvcap.pipeline import RunSummary, default_run_dir, process_session
+
+    try:
+        return process_session(session, run_dir, pipeline, _load_calib(calib_path), force, show_progress)
+    except MvcapError as exc:
+        return RunSummary(str(session), run_dir or default_run_dir(session), error=str(exc))
+
+
+def _run_process(args: argparse.Namespace) -> int:
+    from mvcap.pipeline import DEFAULT_PIPELINE, load_pipeline, with_overrides
+
+    pipeline = with_overrides(load_pipeline(args.pipeline or DEFAULT_PIPELINE), args.overrides)
+    sessions = _session_files(args.sessions)
+    if args.jobs < 1:
+        raise MvcapError(f"-j/--jobs must be at least 1, got {args.jobs}")
+    if len(sessions) == 1:
+        from mvcap.pipeline import process_session
+
+        summary = process_session(sessions[0], args.output, pipeline, _load_calib(args.calib), args.force)
+        print(summary)
+        return 130 if summary.interrupted else 0
+    names = [s.stem for s in sessions]
+    if len(set(names)) != len(names):
+        raise MvcapError("several sessions share a file name; their run folders would collide")
+    parent = args.output or Path("runs")
+    jobs = [(s, parent / s.stem, pipeline, args.calib, args.force, False) for s in sessions]
+    started = time.perf_counter()
+    if args.jobs == 1:
+        summaries = [_process_one(*job) for job in jobs]
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [pool.submit(_process_one, *job) for job in jobs]
+            summaries = []
+            for future in futures:
+                summary = future.result()
+                log.info("%s", summary)
+                summaries.append(summary)
+    print(_summary_table(summaries, time.perf_counter() - started))
+    return 1 if any(s.error for s in summaries) else 0
+
+
+def _summary_table(summaries: Sequence, wall_s: float) -> str:
+    rows = [("session", "frames solved", "status", "time s")]
+    for s in summaries:
+        status = "FAILED: " + s.error if s.error else "up to date" if s.skipped else (
+            "interrupted" if s.interrupted else "ok")
+        rows.append((s.session, f"{s.frames_solved}/{s.frames_total}" if not (s.error or s.skipped) else "-",
+                     status, f"{s.wall_time_s:.1f}"))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(row[:3], widths, strict=True)) + "  " + row[3] for row in rows]
+    failed = sum(1 for s in summaries if s.error)
+    lines.append(f"{len(summaries)} sessions, {failed} failed, {wall_s:.1f} s")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -188,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only on stderr")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_simulate, _add_simulate_boards, _add_info):
+    for add in (_add_process, _add_simulate, _add_simulate_boards, _add_info):
         add(subparsers)
     return parser
 

@@ -1,0 +1,650 @@
+"""Pipeline stages: the slots of a hand-capture pipeline and their methods.
+
+A stage is a small class with declared inputs (``reads``: topic names) and outputs (``writes``:
+:class:`~mvcap.topics.TopicSpec`), parameters with defaults, and a ``process`` method from input
+batches to output batches (``dict[topic, Batch]``, arrays with a leading frame axis). Stages never
+touch MCAP: the runner (:mod:`mvcap.pipeline`) logs every output topic and can feed recorded ones
+back in (replay).
+
+Slots, in pipeline order: ``sync``, ``keypoints2d``, ``undistort``, ``triangulate``, ``hand_model``,
+``pose``, ``ik``, ``solve``, ``export``. ``pose`` and ``ik`` are the two operators G(theta) and
+L(R, T) of the paper's two-step iteration, which ``solve`` alternates per frame; their per-frame
+results are logged under ``/pose`` and ``/ik``.
+
+References
+----------
+Y. Wu and T. S. Huang, "Capturing Articulated Human Hand Motion: A Divide-and-Conquer Approach",
+ICCV 1999, Sec. 3.1 (the two-step iteration).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mvcap.camera import Rig
+from mvcap.hand import (
+    FINGER_KEYPOINTS,
+    JOINT_NAMES,
+    KEYPOINT_NAMES,
+    N_JOINTS,
+    PALM_KEYPOINTS,
+    HandModel,
+    forward_kinematics,
+)
+from mvcap.ik import ik_lm
+from mvcap.objective import hand_error
+from mvcap.pose import fit_rigid, ls_palm_pose
+from mvcap.session import matrix_to_quaternion, quaternion_to_matrix
+from mvcap.topics import Batch, Field, TopicSpec
+from mvcap.triangulation import reprojection_errors, triangulate_dlt
+
+log = logging.getLogger("mvcap.stages")
+
+SESSION = "session"  # pseudo-topic: the recorded session itself (multi-view frames of 2D keypoints)
+
+# --------------------------------------------------------------------------------------------------
+# Topics
+
+SYNC_FRAMES = TopicSpec(
+    "/sync/frames", "mvcap.SyncFrame",
+    "Multi-view frame: which cameras contributed a message, at what capture time.",
+    (
+        Field("present", ("C",), "bool", "camera had a keypoint message in this frame"),
+        Field("camera_times_ns", ("C",), "int", "capture time per camera, ns (-1 if absent)"),
+        Field("source_frames", ("C",), "int", "the message's own frame number per camera (-1 if absent)"),
+    ),
+    per_camera_names=True,
+)
+DETECTIONS = TopicSpec(
+    "/keypoints2d/detections", "mvcap.Detections2D",
+    "2D keypoints per camera (pixels of the distorted image), null where not detected.",
+    (
+        Field("points", ("C", 21, 2), "float", "u, v pixels per camera and keypoint", nullable=True),
+        Field("scores", ("C", 21), "float", "detection score in (0, 1]", nullable=True),
+    ),
+    per_camera_names=True,
+)
+NORMALIZED = TopicSpec(
+    "/undistort/points", "mvcap.NormalizedPoints",
+    "Undistorted normalised image coordinates (x/z, y/z in each camera frame), null where not detected.",
+    (Field("points", ("C", 21, 2), "float", "normalised x, y per camera and keypoint", nullable=True),),
+    per_camera_names=True,
+)
+POINTS3D = TopicSpec(
+    "/triangulate/points3d", "mvcap.Points3D",
+    "Triangulated keypoints (world, metres), null with fewer than min_views views.",
+    (
+        Field("points", (21, 3), "float", "x, y, z world metres", nullable=True),
+        Field("n_views", (21,), "int", "number of views used"),
+        Field("reprojection_error_px", (21, "C"), "float", "reprojection error per camera, px", nullable=True),
+        Field("inlier_views", (21, "C"), "bool", "views used for the point"),
+    ),
+    per_camera_names=True,
+)
+HAND_MODEL = TopicSpec(
+    "/hand_model/model", "mvcap.HandModel",
+    "The subject's hand model used for the whole session (written once, at the first frame's time).",
+    (
+        Field("segments", (5, 3), "float", "segment lengths per finger (thumb first), metres"),
+        Field("palm", (6, 3), "float", "palm keypoints in the right-hand palm frame, metres"),
+        Field("base_rotations", (5, 3, 3), "float", "rest orientation of each finger's first segment"),
+        Field("left", (), "bool", "left hand (mirror image of the right-hand geometry)"),
+        Field("couple_dip", (), "bool", "DIP = 2/3 PIP coupling"),
+        Field("segment_samples", (5, 3), "int", "triangulated frames each segment length was measured in"),
+    ),
+)
+PALM_POSE = TopicSpec(
+    "/pose/palm", "mvcap.PalmPose",
+    "Palm pose from the last G(theta) step of the frame: x_world = R x_palm + T; keypoints used.",
+    (
+        Field("rotation", (4,), "float", "quaternion x, y, z, w of R", nullable=True),
+        Field("translation", (3,), "float", "T, metres", nullable=True),
+        Field("inliers", (21,), "bool", "keypoints the pose was fitted to"),
+        Field("residual_mm", (21,), "float", "3D residual of each keypoint, mm", nullable=True),
+    ),
+)
+JOINTS = TopicSpec(
+    "/ik/joints", "mvcap.JointAngles",
+    "Joint angles from the last L(R, T) step of the frame, radians, in mvcap.hand.JOINT_NAMES order.",
+    (Field("angles", (N_JOINTS,), "float", "joint angles, radians", nullable=True),),
+)
+STATE = TopicSpec(
+    "/solve/state", "mvcap.HandSolution",
+    "The frame's solution: palm pose, joint angles, fitted keypoints; null where the frame was not solved.",
+    (
+        Field("solved", (), "bool", "a solution exists for this frame"),
+        Field("rotation", (4,), "float", "palm quaternion x, y, z, w", nullable=True),
+        Field("translation", (3,), "float", "palm translation, metres", nullable=True),
+        Field("angles", (N_JOINTS,), "float", "joint angles, radians (JOINT_NAMES order)", nullable=True),
+        Field("keypoints", (21, 3), "float", "fitted model keypoints, world metres", nullable=True),
+        Field("error", (), "float", "final e: sum of squared 3D residuals of the used keypoints, m^2",
+              nullable=True),
+        Field("n_inliers", (), "int", "keypoints used in e"),
+    ),
+)
+ITERATIONS = TopicSpec(
+    "/solve/iterations", "mvcap.SolveIterations",
+    "The two-step iteration of the frame: e before any step, then after each G and L step (m^2).",
+    (
+        Field("errors", ("*",), "float", "e^0, e^1 (after G), e^2 (after L), ..."),
+        Field("iterations", (), "int", "G+L rounds run"),
+        Field("converged", (), "bool", "stopped because the change of e fell below the threshold"),
+    ),
+)
+
+# --------------------------------------------------------------------------------------------------
+# Stage base
+
+
+class ParameterError(ValueError):
+    """A stage parameter has the wrong type or value (the pipeline turns it into an MvcapError)."""
+
+
+@dataclass
+class StageContext:
+    """What stages share during a run: the rig, the hand model once known, the seed, the run folder."""
+
+    rig: Rig
+    seed: int = 0
+    run_dir: Path | None = None
+    hand: HandModel | None = None
+    truth_available: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cameras(self) -> list[str]:
+        return self.rig.names
+
+
+class Stage:
+    """A pipeline stage: declared topics and parameters, and a batch-in, batch-out ``process``."""
+
+    slot: ClassVar[str]
+    method: ClassVar[str]
+    defaults: ClassVar[dict[str, Any]] = {}
+    reads: ClassVar[tuple[str, ...]] = ()
+    writes: ClassVar[tuple[TopicSpec, ...]] = ()
+    session_wide: ClassVar[bool] = False  # needs every frame's input before its output (a first pass)
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
+        self.params = check_params(type(self), params)
+        self.context = context
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        raise NotImplementedError
+
+    def finish(self) -> None:
+        """Called once after the last batch (flush files)."""
+
+
+def check_params(stage: type[Stage], params: Mapping[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(params) - set(stage.defaults))
+    if unknown:
+        known = ", ".join(sorted(stage.defaults)) or "none"
+        raise ParameterError(f"{stage.slot} ({stage.method}) has no parameter {', '.join(unknown)} (known: {known})")
+    checked = dict(stage.defaults)
+    for name, value in params.items():
+        default = stage.defaults[name]
+        if default is not None and value is not None:
+            expected = (int, float) if isinstance(default, float) else type(default)
+            if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, expected):
+                raise ParameterError(
+                    f"{stage.slot}.{name} must be {type(default).__name__}, got {value!r}")
+            value = float(value) if isinstance(default, float) else value
+        checked[name] = value
+    return checked
+
+
+def _frame_header(batch: Batch) -> Batch:
+    return {"frame": batch["frame"], "timestamp_ns": batch["timestamp_ns"]}
+
+
+# --------------------------------------------------------------------------------------------------
+# sync, keypoints2d, undistort
+
+
+class SyncStage(Stage):
+    """Group per-camera keypoint messages into multi-view frames by capture time.
+
+    The grouping itself is :meth:`mvcap.session.Session.iter_frames` (documented in
+    docs/session-format.md); this stage records its result.
+    """
+
+    slot, method = "sync", "time"
+    defaults: ClassVar[dict[str, Any]] = {"tolerance_ms": None}
+    reads = (SESSION,)
+    writes = (SYNC_FRAMES,)
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        frames = inputs[SESSION]
+        return {SYNC_FRAMES.topic: _frame_header(frames) | {
+            "present": frames["present"],
+            "camera_times_ns": frames["camera_times_ns"],
+            "source_frames": frames["source_frames"],
+        }}
+
+
+class RecordedKeypointsStage(Stage):
+    """2D keypoints as recorded in the session (``/<cam>/keypoints2d``), optionally score-filtered."""
+
+    slot, method = "keypoints2d", "recorded"
+    defaults: ClassVar[dict[str, Any]] = {"min_score": 0.0}
+    reads = (SESSION,)
+    writes = (DETECTIONS,)
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        frames = inputs[SESSION]
+        points, scores = frames["points"].copy(), frames["scores"].copy()
+        if self.params["min_score"] > 0:
+            # NaN scores (detectors that give none) are kept: only a known low score drops a point.
+            low = scores < self.params["min_score"]
+            points[low] = np.nan
+            scores[low] = np.nan
+        return {DETECTIONS.topic: _frame_header(frames) | {"points": points, "scores": scores}}
+
+
+class UndistortStage(Stage):
+    """Pixels of the distorted image -> undistorted normalised coordinates, per camera."""
+
+    slot, method = "undistort", "newton"
+    reads = (DETECTIONS.topic,)
+    writes = (NORMALIZED,)
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        detections = inputs[DETECTIONS.topic]
+        pixels = detections["points"]
+        normalized = np.stack(
+            [camera.undistort_points(pixels[:, c]) for c, camera in enumerate(self.context.rig.cameras)], axis=1
+        )
+        return {NORMALIZED.topic: _frame_header(detections) | {"points": normalized}}
+
+
+# --------------------------------------------------------------------------------------------------
+# triangulate
+
+
+class DltTriangulateStage(Stage):
+    """Linear (DLT) triangulation over all views of every keypoint, the least-squares baseline."""
+
+    slot, method = "triangulate", "dlt"
+    defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
+    reads = (NORMALIZED.topic, DETECTIONS.topic)
+    writes = (POINTS3D,)
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        normalized = inputs[NORMALIZED.topic]["points"]  # (B, C, 21, 2)
+        pixels = inputs[DETECTIONS.topic]["points"]
+        rig = self.context.rig
+        extrinsics = np.stack([np.hstack([c.R, c.t[:, None]]) for c in rig.cameras])
+        per_point = np.swapaxes(normalized, 1, 2)  # (B, 21, C, 2)
+        valid = np.all(np.isfinite(per_point), axis=-1)
+        n_views = valid.sum(axis=-1)
+        points = triangulate_dlt(extrinsics, per_point, valid)
+        points[n_views < max(2, self.params["min_views"])] = np.nan
+        errors = reprojection_errors(rig, points, np.swapaxes(pixels, 1, 2))
+        return {POINTS3D.topic: _frame_header(inputs[NORMALIZED.topic]) | {
+            "points": points,
+            "n_views": np.where(np.isfinite(points[..., 0]), n_views, 0),
+            "reprojection_error_px": errors,
+            "inlier_views": valid & np.isfinite(points[..., :1]),
+        }}
+
+
+# --------------------------------------------------------------------------------------------------
+# hand_model
+
+
+# Segments measured for the subject's model: (from, to) keypoints of each finger's three segments.
+_SEGMENTS = np.stack([FINGER_KEYPOINTS[:, :-1], FINGER_KEYPOINTS[:, 1:]], axis=-1)  # (5, 3, 2)
+_HISTOGRAM_BIN_M = 1e-4  # 0.1 mm
+_HISTOGRAM_MAX_M = 0.3
+
+
+class MedianHandModelStage(Stage):
+    """Subject hand model: the median of each triangulated segment length over the whole session.
+
+    Lengths are accumulated in 0.1 mm histograms (bounded memory for any session length); the median of
+    the wrist-to-MCP distances relative to the generic model scales the palm. A segment measured in
+    fewer than ``min_samples`` frames keeps the generic length scaled like the palm.
+    """
+
+    slot, method = "hand_model", "median"
+    defaults: ClassVar[dict[str, Any]] = {"side": "right", "min_samples": 10, "couple_dip": True}
+    reads = (POINTS3D.topic,)
+    writes = (HAND_MODEL,)
+    session_wide = True
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
+        super().__init__(params, context)
+        if self.params["side"] not in ("right", "left"):
+            raise ParameterError(f"hand_model.side must be 'right' or 'left', got {self.params['side']!r}")
+        n_bins = round(_HISTOGRAM_MAX_M / _HISTOGRAM_BIN_M)
+        self._segments = np.zeros((5, 3, n_bins), dtype=np.int64)
+        self._palm = np.zeros((5, n_bins), dtype=np.int64)  # wrist -> thumb_cmc, index..pinky MCP
+        self._emitted = False
+
+    def accumulate(self, inputs: Mapping[str, Batch]) -> None:
+        """First pass: add one batch of triangulated frames to the length histograms."""
+        batch = inputs[POINTS3D.topic]
+        points = batch["points"]
+        segments = np.linalg.norm(points[:, _SEGMENTS[..., 1]] - points[:, _SEGMENTS[..., 0]], axis=-1)
+        palm = np.linalg.norm(points[:, PALM_KEYPOINTS[1:]] - points[:, :1], axis=-1)
+        for histogram, lengths in ((self._segments, segments), (self._palm, palm)):
+            bins = np.floor(lengths / _HISTOGRAM_BIN_M)
+            ok = np.isfinite(bins) & (bins < histogram.shape[-1])
+            flat = histogram.reshape(-1, histogram.shape[-1])
+            index = np.broadcast_to(np.arange(flat.shape[0]).reshape(lengths.shape[1:]), lengths.shape)
+            np.add.at(flat, (index[ok], bins[ok].astype(np.int64)), 1)
+
+    def model(self) -> tuple[HandModel, np.ndarray]:
+        generic = HandModel.default(side=self.params["side"]).replace(couple_dip=self.params["couple_dip"])
+        palm_lengths, palm_counts = _histogram_medians(self._palm)
+        reference = np.linalg.norm(generic.palm[1:], axis=-1)
+        usable = palm_counts >= self.params["min_samples"]
+        scale = float(np.median(palm_lengths[usable] / reference[usable])) if usable.any() else 1.0
+        segment_lengths, counts = _histogram_medians(self._segments)
+        segments = np.where(counts >= self.params["min_samples"], segment_lengths, generic.segments * scale)
+        return generic.replace(palm=generic.palm * scale, segments=segments), counts
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        """Main pass: the model, once, at the first frame's time (nothing for later batches)."""
+        if self._emitted:
+            return {}
+        self._emitted = True
+        model, counts = self.model()
+        self.context.hand = model
+        batch = inputs[POINTS3D.topic]
+        log.info("hand model (%s): palm scale %.3f, segments (mm) %s", self.method,
+                 model.palm[3, 0] / HandModel().palm[3, 0], np.round(model.segments * 1e3, 1).tolist())
+        return {HAND_MODEL.topic: hand_model_batch(model, counts, int(batch["frame"][0]),
+                                                   int(batch["timestamp_ns"][0]))}
+
+
+def _histogram_medians(histograms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    counts = histograms.sum(axis=-1)
+    cumulative = np.cumsum(histograms, axis=-1)
+    median_bin = np.argmax(cumulative >= (counts[..., None] + 1) / 2, axis=-1)
+    return (median_bin + 0.5) * _HISTOGRAM_BIN_M, counts
+
+
+class DefaultHandModelStage(MedianHandModelStage):
+    """The generic adult model, scaled by ``scale`` (no measurement)."""
+
+    method = "default"
+    defaults: ClassVar[dict[str, Any]] = {"side": "right", "scale": 1.0, "couple_dip": True}
+    session_wide = False
+
+    def model(self) -> tuple[HandModel, np.ndarray]:
+        generic = HandModel.default(side=self.params["side"], scale=self.params["scale"])
+        return generic.replace(couple_dip=self.params["couple_dip"]), np.zeros((5, 3), dtype=np.int64)
+
+
+def hand_model_batch(model: HandModel, counts: np.ndarray, frame: int, time_ns: int) -> Batch:
+    return {
+        "frame": np.array([frame]), "timestamp_ns": np.array([time_ns]),
+        "segments": model.segments[None], "palm": model.palm[None], "base_rotations": model.base_rotations[None],
+        "left": np.array([model.side == "left"]), "couple_dip": np.array([model.couple_dip]),
+        "segment_samples": counts[None],
+    }
+
+
+def hand_model_from_batch(batch: Batch) -> HandModel:
+    return HandModel(
+        palm=batch["palm"][0], segments=batch["segments"][0], base_rotations=batch["base_rotations"][0],
+        side="left" if batch["left"][0] else "right", couple_dip=bool(batch["couple_dip"][0]),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# pose and ik: the operators G(theta) and L(R, T)
+
+
+class OperatorStage(Stage):
+    """A stage that ``solve`` calls per frame and iteration; the runner logs its results under its slot."""
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        return {}  # its work happens inside solve
+
+
+class LsPoseStage(OperatorStage):
+    """G(theta), least squares: closed-form rigid fit of the model keypoints FK(theta) to the observed."""
+
+    slot, method = "pose", "ls"
+    reads = (POINTS3D.topic, HAND_MODEL.topic)
+    writes = (PALM_POSE,)
+
+    def fit(self, model: HandModel, angles: np.ndarray, observed: np.ndarray, weights: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pose (R (3, 3), T (3,)) and the weights it used, shape (21,)."""
+        rotation, translation = ls_palm_pose(model, angles, observed, weights)
+        return rotation, translation, weights
+
+
+class LmIkStage(OperatorStage):
+    """L(R, T), gradient baseline: bounded Levenberg-Marquardt-style least squares from theta(t-1)."""
+
+    slot, method = "ik", "lm"
+    defaults: ClassVar[dict[str, Any]] = {"max_nfev": 100, "fingertips_only": False}
+    reads = (POINTS3D.topic, HAND_MODEL.topic)
+    writes = (JOINTS,)
+
+    def solve(self, model: HandModel, rotation: np.ndarray, translation: np.ndarray, observed: np.ndarray,
+              weights: np.ndarray, initial: np.ndarray) -> np.ndarray:
+        """Joint angles (20,) from the free angles ``initial`` (16,) with the pose fixed."""
+        result = ik_lm(model, rotation, translation, observed, weights, initial,
+                       fingertips_only=self.params["fingertips_only"], max_nfev=self.params["max_nfev"])
+        return result.angles
+
+
+# --------------------------------------------------------------------------------------------------
+# solve
+
+
+class AlternatingSolveStage(Stage):
+    """The two-step iteration per frame: R, T = G(theta); theta = L(R, T); until e stops decreasing.
+
+    e(R, T, theta) is the weighted sum of squared 3D distances between the model keypoints
+    FK(theta) placed at (R, T) and the triangulated keypoints (:func:`mvcap.objective.hand_error`);
+    both operators minimise it and a step is kept only if it does not increase e, so the sequence
+    e^0 >= e^1 >= ... holds on every frame (the paper's convergence theorem). Frame t starts from the
+    solution of t-1; the first frame (and any frame after an unsolved one) starts from the paper's
+    all-zero hand state, with the palm pose fitted to the six palm keypoints.
+    """
+
+    slot, method = "solve", "alternate"
+    defaults: ClassVar[dict[str, Any]] = {
+        "max_iterations": 10, "tolerance": 1e-3, "min_palm_points": 3, "restart_after_unsolved": True,
+    }
+    reads = (POINTS3D.topic, HAND_MODEL.topic)
+    writes = (STATE, ITERATIONS, PALM_POSE, JOINTS)
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext, pose: LsPoseStage, ik: LmIkStage) -> None:
+        super().__init__(params, context)
+        self.pose, self.ik = pose, ik
+        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        points = inputs[POINTS3D.topic]
+        model = self.context.hand
+        if model is None:
+            model = hand_model_from_batch(inputs[HAND_MODEL.topic])
+            self.context.hand = model
+        n = len(points["frame"])
+        state = _frame_header(points) | {
+            "solved": np.zeros(n, bool), "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
+            "angles": np.full((n, N_JOINTS), np.nan), "keypoints": np.full((n, 21, 3), np.nan),
+            "error": np.full(n, np.nan), "n_inliers": np.zeros(n, np.int64),
+        }
+        width = 2 * self.params["max_iterations"] + 1
+        iterations = _frame_header(points) | {
+            "errors": np.full((n, width), np.nan), "iterations": np.zeros(n, np.int64), "converged": np.zeros(n, bool),
+        }
+        pose = _frame_header(points) | {
+            "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
+            "inliers": np.zeros((n, 21), bool), "residual_mm": np.full((n, 21), np.nan),
+        }
+        joints = _frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan)}
+        for i in range(n):
+            result = self._solve_frame(model, points["points"][i], int(points["frame"][i]))
+            if result is None:
+                continue
+            rotation, translation, angles, weights, errors, converged = result
+            keypoints = forward_kinematics(model, angles, rotation, translation)
+            quaternion = matrix_to_quaternion(rotation)
+            state["solved"][i] = True
+            state["rotation"][i], state["translation"][i], state["angles"][i] = quaternion, translation, angles
+            state["keypoints"][i], state["error"][i] = keypoints, errors[-1]
+            state["n_inliers"][i] = int(np.count_nonzero(weights))
+            iterations["errors"][i, : len(errors)] = errors
+            iterations["iterations"][i] = (len(errors) - 1) // 2
+            iterations["converged"][i] = converged
+            pose["rotation"][i], pose["translation"][i], pose["inliers"][i] = quaternion, translation, weights > 0
+            pose["residual_mm"][i] = np.linalg.norm(keypoints - points["points"][i], axis=-1) * 1e3
+            joints["angles"][i] = angles
+        return {STATE.topic: state, ITERATIONS.topic: iterations, PALM_POSE.topic: pose, JOINTS.topic: joints}
+
+    def _solve_frame(self, model: HandModel, observed: np.ndarray, frame: int):
+        weights = np.isfinite(observed[:, 0]).astype(np.float64)
+        palm_weights = np.zeros(21)
+        palm_weights[PALM_KEYPOINTS] = weights[PALM_KEYPOINTS]
+        if np.count_nonzero(palm_weights) < self.params["min_palm_points"]:
+            log.warning("frame %d not solved: %d of 6 palm keypoints triangulated (need %d)", frame,
+                        int(np.count_nonzero(palm_weights)), self.params["min_palm_points"])
+            if self.params["restart_after_unsolved"]:
+                self._previous = None
+            return None
+        if self._previous is None:
+            angles = np.zeros(N_JOINTS)
+            rotation, translation = fit_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights[PALM_KEYPOINTS])
+            if not np.all(np.isfinite(rotation)):
+                log.warning("frame %d not solved: palm keypoints are degenerate (collinear)", frame)
+                return None
+        else:
+            rotation, translation, angles = self._previous
+        error = float(hand_error(model, rotation, translation, angles, observed, weights))
+        errors = [error]
+        converged = False
+        for _ in range(self.params["max_iterations"]):
+            start = error
+            # G(theta): keep the new pose only if it does not increase e (it cannot, up to rounding).
+            new_rotation, new_translation, used = self.pose.fit(model, angles, observed, weights)
+            if np.all(np.isfinite(new_rotation)):
+                candidate = float(hand_error(model, new_rotation, new_translation, angles, observed, used))
+                if candidate <= error:
+                    rotation, translation, error = new_rotation, new_translation, candidate
+            errors.append(error)
+            # L(R, T): the IK never returns a worse e than its start.
+            new_angles = self.ik.solve(model, rotation, translation, observed, weights, model.free(angles))
+            candidate = float(hand_error(model, rotation, translation, new_angles, observed, weights))
+            if candidate <= error:
+                angles, error = new_angles, candidate
+            errors.append(error)
+            if start - error <= self.params["tolerance"] * start:
+                converged = True
+                break
+        self._previous = (rotation, translation, angles)
+        return rotation, translation, angles, weights, errors, converged
+
+
+# --------------------------------------------------------------------------------------------------
+# export
+
+
+def csv_header() -> list[str]:
+    columns = ["frame", "timestamp_ns", "palm_qx", "palm_qy", "palm_qz", "palm_qw", "palm_tx", "palm_ty", "palm_tz"]
+    columns += [f"{name}_deg" for name in JOINT_NAMES]
+    columns += [f"{name}_{axis}" for name in KEYPOINT_NAMES for axis in "xyz"]
+    return [*columns, "reproj_err_px", "n_inliers"]
+
+
+class CsvExportStage(Stage):
+    """``hand.csv``: one row per frame (empty cells where the frame was not solved)."""
+
+    slot, method = "export", "csv"
+    defaults: ClassVar[dict[str, Any]] = {"filename": "hand.csv"}
+    reads = (STATE.topic, DETECTIONS.topic)
+    writes = ()
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
+        super().__init__(params, context)
+        self._buffer = io.StringIO()
+        self._writer = csv.writer(self._buffer, lineterminator="\n")
+        self._writer.writerow(csv_header())
+        self._file: io.TextIOBase | None = None
+
+    @property
+    def path(self) -> Path:
+        assert self.context.run_dir is not None
+        return self.context.run_dir / self.params["filename"]
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        state = inputs[STATE.topic]
+        errors = reprojection_rms(self.context.rig, state["keypoints"], inputs[DETECTIONS.topic]["points"])
+        for i, frame in enumerate(state["frame"]):
+            row: list[object] = [int(frame), int(state["timestamp_ns"][i])]
+            if state["solved"][i]:
+                numbers = np.concatenate([state["rotation"][i], state["translation"][i],
+                                          np.rad2deg(state["angles"][i]), state["keypoints"][i].ravel(), [errors[i]]])
+                row += [repr(float(v)) if np.isfinite(v) else "" for v in numbers]
+                row.append(int(state["n_inliers"][i]))
+            else:
+                row += [""] * (len(csv_header()) - 2)
+            self._writer.writerow(row)
+        if self._file is None:
+            self._file = self.path.open("w", encoding="utf-8", newline="")
+        self._file.write(self._buffer.getvalue())
+        self._buffer.seek(0)
+        self._buffer.truncate()
+        return {}
+
+    def finish(self) -> None:
+        if self._file is None:
+            self._file = self.path.open("w", encoding="utf-8", newline="")
+            self._file.write(self._buffer.getvalue())
+        self._file.close()
+
+
+def reprojection_rms(rig: Rig, keypoints: np.ndarray, detections: np.ndarray) -> np.ndarray:
+    """Median reprojection error (px) of fitted keypoints (B, 21, 3) against detections (B, C, 21, 2): (B,)."""
+    projected = rig.project(keypoints)  # (C, B, 21, 2)
+    distances = np.linalg.norm(np.moveaxis(projected, 0, 1) - detections, axis=-1)  # (B, C, 21)
+    flat = distances.reshape(len(distances), -1)
+    with np.errstate(all="ignore"):
+        out = np.full(len(flat), np.nan)
+        has = np.isfinite(flat).any(axis=1)
+        out[has] = np.nanmedian(flat[has], axis=1)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Registry
+
+STAGE_CLASSES: dict[tuple[str, str], type[Stage]] = {
+    (cls.slot, cls.method): cls
+    for cls in (
+        SyncStage, RecordedKeypointsStage, UndistortStage, DltTriangulateStage, MedianHandModelStage,
+        DefaultHandModelStage, LsPoseStage, LmIkStage, AlternatingSolveStage, CsvExportStage,
+    )
+}
+SLOTS: tuple[str, ...] = ("sync", "keypoints2d", "undistort", "triangulate", "hand_model", "pose", "ik", "solve",
+                          "export")
+TOPICS: dict[str, TopicSpec] = {
+    spec.topic: spec for spec in (SYNC_FRAMES, DETECTIONS, NORMALIZED, POINTS3D, HAND_MODEL, PALM_POSE, JOINTS,
+                                  STATE, ITERATIONS)
+}
+
+
+def quaternions_to_matrices(quaternions: np.ndarray) -> np.ndarray:
+    """(…, 4) quaternions with NaN rows -> (…, 3, 3) rotations with NaN rows."""
+    out = np.full(quaternions.shape[:-1] + (3, 3), np.nan)
+    ok = np.all(np.isfinite(quaternions), axis=-1)
+    out[ok] = quaternion_to_matrix(quaternions[ok])
+    return out
