@@ -273,6 +273,33 @@ def _summary_table(summaries: Sequence, wall_s: float) -> str:
 
 
 # --------------------------------------------------------------------------------------------------
+# mvcap replay
+
+
+def _add_replay(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "replay",
+        help="re-run a stage (and the ones after it) from the inputs recorded in a run",
+        description="Re-run one stage of a recorded run from its recorded inputs, without the original session.",
+    )
+    parser.add_argument("run", type=Path, help="run.mcap of an earlier run")
+    parser.add_argument("--stage", required=True, help="stage to re-run, e.g. ik")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                        help="override a stage parameter (repeatable)")
+    parser.add_argument("-o", "--output", type=Path, help="new run folder (default <run folder>-replay-<stage>)")
+    parser.add_argument("--only", action="store_true", help="re-run that stage alone, not the ones after it")
+    parser.set_defaults(handler=_run_replay)
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from mvcap.replay import replay_run
+
+    summary = replay_run(args.run, args.stage, args.overrides, args.output, args.only)
+    print(summary)
+    return 130 if summary.interrupted else 0
+
+
+# --------------------------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -284,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only on stderr")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_process, _add_simulate, _add_simulate_boards, _add_info):
+    for add in (_add_process, _add_replay, _add_simulate, _add_simulate_boards, _add_info):
         add(subparsers)
     return parser
 

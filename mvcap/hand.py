@@ -44,6 +44,7 @@ from typing import Literal
 import numpy as np
 
 __all__ = [
+    "ABDUCTION_SIGN",
     "BONES",
     "DIP_PIP_RATIO",
     "FINGERS",
@@ -119,7 +120,7 @@ JOINT_LIMITS_DEG = np.array(
 JOINT_LIMITS = np.deg2rad(JOINT_LIMITS_DEG)
 
 # Abduction direction per finger in the right-hand palm frame: +1 turns towards +y (radial side).
-_ABDUCTION_SIGN = np.array([1.0, 1.0, 1.0, -1.0, -1.0])
+ABDUCTION_SIGN = np.array([1.0, 1.0, 1.0, -1.0, -1.0])
 
 
 def _rot_x(angle: float) -> np.ndarray:
@@ -340,7 +341,7 @@ def finger_forward_kinematics(
     # Angle-major copy, (4, ..., F): every later operation then runs on contiguous planes, one
     # coordinate at a time, which is ~3x faster than broadcasting over short (..., 3) rows.
     cumulative = np.moveaxis(np.asarray(angles), -1, 0).astype(dtype)  # a copy
-    cumulative[1] *= _ABDUCTION_SIGN[fingers].astype(dtype)
+    cumulative[1] *= ABDUCTION_SIGN[fingers].astype(dtype)
     cumulative[2] += cumulative[0]
     cumulative[3] += cumulative[2]
     cos, sin = np.cos(cumulative), np.sin(cumulative)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from mvcap.hand import _ABDUCTION_SIGN, FINGER_KEYPOINTS, N_JOINTS, N_KEYPOINTS, HandModel
+from mvcap.hand import ABDUCTION_SIGN, FINGER_KEYPOINTS, N_JOINTS, N_KEYPOINTS, HandModel
 from mvcap.objective import hand_error, observation_weights
 
 __all__ = ["FINGERTIP_KEYPOINTS", "IKResult", "finger_jacobian", "ik_lm"]
@@ -59,7 +59,8 @@ class IKResult:
     nfev : int
         Residual evaluations spent (0 when nothing was observed).
     success : bool
-        The optimiser met a convergence criterion (not just ``max_nfev``).
+        The optimiser met a convergence criterion (rather than running out of ``max_nfev``); also
+        True when there was nothing to fit.
     """
 
     angles: np.ndarray
@@ -105,7 +106,7 @@ def finger_jacobian(model: HandModel, angles: np.ndarray) -> tuple[np.ndarray, n
         raise ValueError(f"finger angles must have shape (..., 5, 4), got {angles.shape}")
     rotations = model.base_rotations  # (5, 3, 3): columns rest direction, flexion axis, dorsal direction
     lengths = model.segments  # (5, 3)
-    abduction_sign = _ABDUCTION_SIGN
+    abduction_sign = ABDUCTION_SIGN
 
     psi = abduction_sign * angles[..., 1]  # (..., 5)
     phi = np.cumsum(angles[..., [0, 2, 3]], axis=-1)  # (..., 5, 3)
@@ -189,8 +190,9 @@ def ik_lm(
         Starting angles, typically the previous frame's: the free angles (16 with the DIP coupling,
         20 without), or all 20 angles (the coupled DIPs are then ignored). Clipped into the limits.
     fingertips_only : bool
-        Fit only the five fingertips (the paper's multi-camera variant; a finger then has more angles
-        than its tip has coordinates only for the thumb, but the solution is in general not unique).
+        Fit only the five fingertips (the paper's multi-camera variant). Each finger then has as many
+        free angles as its tip has coordinates (the thumb one more), so the IK has several exact
+        solutions in general and the one found depends on ``initial``.
     max_nfev : int
         Budget of residual evaluations.
     ftol : float
@@ -246,6 +248,10 @@ def ik_lm(
     targets = ((observed[_MOVING_KEYPOINTS].reshape(15, 3) - translation) @ rotation)[rows]
     row_scale = np.sqrt(moving_weights[rows])[:, None]
     active_expansion = expansion[:, active]
+    # scipy's exact trust-region solver converges only linearly (100+ evaluations instead of ~6) on
+    # problems with fewer residuals than unknowns, e.g. the five tips (15) against 16 angles; zero
+    # residuals appended up to the number of unknowns change nothing but the shape and cure that.
+    padding = max(0, active.size - 3 * rows.size)
     cache: dict[str, np.ndarray] = {}
 
     def evaluate(x: np.ndarray) -> None:
@@ -253,13 +259,15 @@ def ik_lm(
             return
         free = start.copy()
         free[active] = x
-        positions, jacobian = finger_jacobian(model, model.expand(free).reshape(5, 4))
-        block = np.zeros((5, 3, 3, 5, 4))
-        block[np.arange(5), :, :, np.arange(5), :] = jacobian
+        positions, by_angles = finger_jacobian(model, model.expand(free).reshape(5, 4))
+        block = np.zeros((5, 3, 3, 5, 4))  # block-diagonal by finger: [finger, keypoint, xyz, finger, angle]
+        block[np.arange(5), :, :, np.arange(5), :] = by_angles
         by_free = block.reshape(15, 3, N_JOINTS)[rows] @ active_expansion  # (rows, 3, n_active)
         cache["x"] = x.copy()
-        cache["residuals"] = ((positions.reshape(15, 3)[rows] - targets) * row_scale).ravel()
-        cache["jacobian"] = (by_free * row_scale[:, :, None]).reshape(-1, active.size)
+        scaled_residuals = ((positions.reshape(15, 3)[rows] - targets) * row_scale).ravel()
+        scaled_jacobian = (by_free * row_scale[:, :, None]).reshape(-1, active.size)
+        cache["residuals"] = np.concatenate([scaled_residuals, np.zeros(padding)])
+        cache["jacobian"] = np.concatenate([scaled_jacobian, np.zeros((padding, active.size))])
 
     def residuals(x: np.ndarray) -> np.ndarray:
         evaluate(x)
@@ -284,6 +292,9 @@ def ik_lm(
     free = start.copy()
     free[active] = np.clip(solution.x, limits[:, 0], limits[:, 1])
     final_error = error_of(free)
+    converged = bool(solution.status > 0)
+    # trf starts from a point moved strictly inside the bounds, so it can end marginally worse than a
+    # start that was already optimal on a bound.
     if not final_error <= initial_error:  # also catches NaN
-        return IKResult(model.expand(start), start, initial_error, initial_error, int(solution.nfev), False)
-    return IKResult(model.expand(free), free, final_error, initial_error, int(solution.nfev), bool(solution.status > 0))
+        return IKResult(model.expand(start), start, initial_error, initial_error, int(solution.nfev), converged)
+    return IKResult(model.expand(free), free, final_error, initial_error, int(solution.nfev), converged)

@@ -153,7 +153,12 @@ def pipeline_from_dict(document: object, source: str) -> Pipeline:
         params = entry.get("params") or {}
         if not isinstance(params, dict):
             raise PipelineError(f"{source}: params of stage {slot!r} must be a mapping")
-        stages.append(StageConfig(slot, method, dict(params)))
+        try:
+            # Stored with every default filled in, so the manifest and the config hash say exactly what ran.
+            checked = check_params(STAGE_CLASSES[(slot, method)], params)
+        except ParameterError as exc:
+            raise PipelineError(f"{source}: {exc}") from exc
+        stages.append(StageConfig(slot, method, checked))
     pipeline = Pipeline(str(document.get("name", Path(source).stem)), seed, tuple(stages),
                         str(document.get("description", "")))
     validate(pipeline, source)
@@ -204,10 +209,6 @@ def validate(pipeline: Pipeline, source: str, available: Iterable[str] = (SESSIO
         raise PipelineError(f"{source}: a stage appears twice: {slots}")
     for config in pipeline.stages:
         cls = STAGE_CLASSES[(config.slot, config.method)]
-        try:
-            check_params(cls, config.params)
-        except ParameterError as exc:
-            raise PipelineError(f"{source}: {exc}") from exc
         missing = [topic for topic in cls.reads if topic not in written]
         if missing:
             raise PipelineError(f"{source}: stage {config.slot!r} reads {', '.join(missing)}, "
@@ -244,6 +245,7 @@ class RunSummary:
     frames_solved: int = 0
     wall_time_s: float = 0.0
     stage_time_s: dict[str, float] = field(default_factory=dict)
+    stage_summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
     interrupted: bool = False
     skipped: bool = False
     error: str | None = None
@@ -513,20 +515,20 @@ def process_session(
     if not force and run_is_up_to_date(run_dir, input_hash, pipeline):
         summary.skipped = True
         return summary
-    temporary = _temporary_dir(run_dir)
+    temporary = temporary_run_dir(run_dir)
     try:
         with log_to_file(temporary / "run.log"):
             context = StageContext(rig=rig, seed=pipeline.seed, run_dir=temporary, truth_available=session.has_truth)
             stages = build_stages(pipeline, context)
             execute(session_input(session, pipeline, input_hash), rig, pipeline, stages, context, summary)
-        _replace_dir(temporary, run_dir)
+        replace_dir(temporary, run_dir)
     except BaseException:
         shutil.rmtree(temporary, ignore_errors=True)
         raise
     return summary
 
 
-def _temporary_dir(run_dir: Path) -> Path:
+def temporary_run_dir(run_dir: Path) -> Path:
     try:
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         temporary = run_dir.parent / f".{run_dir.name}.tmp-{os.getpid()}"
@@ -537,7 +539,7 @@ def _temporary_dir(run_dir: Path) -> Path:
     return temporary
 
 
-def _replace_dir(temporary: Path, run_dir: Path) -> None:
+def replace_dir(temporary: Path, run_dir: Path) -> None:
     if run_dir.exists():
         old = run_dir.parent / f".{run_dir.name}.old-{os.getpid()}"
         os.replace(run_dir, old)
@@ -652,8 +654,9 @@ def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Sta
     summary.interrupted = interrupted
     summary.wall_time_s = time.perf_counter() - started
     summary.stage_time_s = {slot: round(seconds, 3) for slot, seconds in timings.items()}
+    summary.stage_summaries = {stage.slot: stage.summary() for stage in stages if stage.summary()}
     for slot, seconds in timings.items():
-        log.info("stage %-12s %8.3f s", slot, seconds)
+        log.info("stage %-12s %8.3f s  %s", slot, seconds, summary.stage_summaries.get(slot, ""))
     unsolved = summary.frames_total - summary.frames_solved
     log.info("%d/%d frames solved%s", summary.frames_solved, summary.frames_total,
              f" ({unsolved} unsolved: reasons above)" if unsolved else "")
@@ -697,6 +700,7 @@ def _write_manifest(out: Path, source: RunInput, rig: Rig, pipeline: Pipeline, s
         "interrupted": summary.interrupted,
         "wall_time_s": round(summary.wall_time_s, 3),
         "stage_wall_time_s": summary.stage_time_s,
+        "stage_summaries": summary.stage_summaries,
         "outputs": ["run.mcap", "hand.csv", "run.log", "manifest.yaml"],
     }
     (out / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False), encoding="utf-8")

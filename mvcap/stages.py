@@ -44,7 +44,7 @@ from mvcap.objective import hand_error
 from mvcap.pose import fit_rigid, ls_palm_pose
 from mvcap.session import matrix_to_quaternion, quaternion_to_matrix
 from mvcap.topics import Batch, Field, TopicSpec
-from mvcap.triangulation import reprojection_errors, triangulate_dlt
+from mvcap.triangulation import extrinsic_matrices, reprojection_errors, triangulate_dlt
 
 log = logging.getLogger("mvcap.stages")
 
@@ -184,6 +184,10 @@ class Stage:
     def finish(self) -> None:
         """Called once after the last batch (flush files)."""
 
+    def summary(self) -> dict[str, Any]:
+        """Figures about the run so far, for run.log and manifest.yaml."""
+        return {}
+
 
 def check_params(stage: type[Stage], params: Mapping[str, Any]) -> dict[str, Any]:
     unknown = sorted(set(params) - set(stage.defaults))
@@ -193,6 +197,12 @@ def check_params(stage: type[Stage], params: Mapping[str, Any]) -> dict[str, Any
     checked = dict(stage.defaults)
     for name, value in params.items():
         default = stage.defaults[name]
+        if isinstance(default, float) and isinstance(value, str):
+            # YAML 1.1 (PyYAML) reads 1e-5 as a string: accept any float literal for float parameters.
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if default is not None and value is not None:
             expected = (int, float) if isinstance(default, float) else type(default)
             if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, expected):
@@ -278,18 +288,25 @@ class DltTriangulateStage(Stage):
     defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
     reads = (NORMALIZED.topic, DETECTIONS.topic)
     writes = (POINTS3D,)
+    _keypoints = 0
+    _untriangulated = 0
+
+    def summary(self) -> dict[str, Any]:
+        return {"keypoints": self._keypoints, "untriangulated (fewer than min_views views)": self._untriangulated}
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         normalized = inputs[NORMALIZED.topic]["points"]  # (B, C, 21, 2)
         pixels = inputs[DETECTIONS.topic]["points"]
         rig = self.context.rig
-        extrinsics = np.stack([np.hstack([c.R, c.t[:, None]]) for c in rig.cameras])
+        extrinsics = extrinsic_matrices(rig)
         per_point = np.swapaxes(normalized, 1, 2)  # (B, 21, C, 2)
         valid = np.all(np.isfinite(per_point), axis=-1)
         n_views = valid.sum(axis=-1)
         points = triangulate_dlt(extrinsics, per_point, valid)
         points[n_views < max(2, self.params["min_views"])] = np.nan
         errors = reprojection_errors(rig, points, np.swapaxes(pixels, 1, 2))
+        self._keypoints += points.shape[0] * points.shape[1]
+        self._untriangulated += int(np.count_nonzero(~np.isfinite(points[..., 0])))
         return {POINTS3D.topic: _frame_header(inputs[NORMALIZED.topic]) | {
             "points": points,
             "n_views": np.where(np.isfinite(points[..., 0]), n_views, 0),
@@ -470,6 +487,13 @@ class AlternatingSolveStage(Stage):
         super().__init__(params, context)
         self.pose, self.ik = pose, ik
         self._previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._counts = {"frames": 0, "unsolved": 0, "converged": 0, "iterations": 0}
+
+    def summary(self) -> dict[str, Any]:
+        solved = self._counts["frames"] - self._counts["unsolved"]
+        return {"frames": self._counts["frames"], "unsolved": self._counts["unsolved"],
+                "converged (by the threshold, not the cap)": self._counts["converged"],
+                "mean iterations": round(self._counts["iterations"] / solved, 3) if solved else None}
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         points = inputs[POINTS3D.topic]
@@ -494,9 +518,13 @@ class AlternatingSolveStage(Stage):
         joints = _frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan)}
         for i in range(n):
             result = self._solve_frame(model, points["points"][i], int(points["frame"][i]))
+            self._counts["frames"] += 1
             if result is None:
+                self._counts["unsolved"] += 1
                 continue
             rotation, translation, angles, weights, errors, converged = result
+            self._counts["converged"] += int(converged)
+            self._counts["iterations"] += (len(errors) - 1) // 2
             keypoints = forward_kinematics(model, angles, rotation, translation)
             quaternion = matrix_to_quaternion(rotation)
             state["solved"][i] = True
@@ -513,6 +541,9 @@ class AlternatingSolveStage(Stage):
 
     def _solve_frame(self, model: HandModel, observed: np.ndarray, frame: int):
         weights = np.isfinite(observed[:, 0]).astype(np.float64)
+        if self.ik.params["fingertips_only"]:
+            # The paper's multi-camera variant: only the end-effectors (and the palm) enter e, in both steps.
+            weights[np.setdiff1d(FINGER_KEYPOINTS[:, 1:3], PALM_KEYPOINTS)] = 0.0
         palm_weights = np.zeros(21)
         palm_weights[PALM_KEYPOINTS] = weights[PALM_KEYPOINTS]
         if np.count_nonzero(palm_weights) < self.params["min_palm_points"]:

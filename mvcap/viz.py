@@ -44,6 +44,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,7 @@ from mvcap.camera import Camera, Rig
 from mvcap.errors import MvcapError
 from mvcap.files import atomic_write_text
 from mvcap.hand import BONES, N_KEYPOINTS
-from mvcap.session import WORLD_FRAME, matrix_to_quaternion
+from mvcap.session import WORLD_FRAME
 
 __all__ = [
     "CAMERAS_SCENE_TOPIC",
@@ -126,6 +127,9 @@ _FRUSTUM_LINE_M = 0.002
 _FRUSTUM_LABEL_PX = 14.0
 
 _BONES = np.array(BONES, dtype=np.int64)  # (21, 2)
+_EYE = np.eye(3)
+_NO_POINTS = np.full((N_KEYPOINTS, 3), np.nan)
+_NO_POINTS.setflags(write=False)
 
 
 class VizError(MvcapError, ValueError):
@@ -196,7 +200,9 @@ def _array(value: Any, shape: tuple[int, ...], what: str, finite: bool = False) 
 
 def _rotation(value: Any, what: str) -> np.ndarray:
     rotation = _array(value, (3, 3), what, finite=True)
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
+    (a, b, c), (d, e, f), (g, h, i) = rotation.tolist()
+    determinant = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if np.abs(rotation @ rotation.T - _EYE).max() > 1e-6 or determinant < 0:
         raise VizError(f"{what} is not a rotation matrix (orthonormal, det +1)")
     return rotation
 
@@ -251,10 +257,31 @@ def camera_calibration(camera: Camera, timestamp_ns: int) -> CameraCalibration:
     return message
 
 
+def _quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)``, ``w >= 0``, of one rotation matrix, shape (3, 3).
+
+    The scalar twin of :func:`mvcap.session.matrix_to_quaternion` (Shepperd's method: divide by the
+    largest of the four squared components), about ten times faster for a single matrix.
+    """
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = rotation.tolist()
+    trace = m00 + m11 + m22
+    largest = max(trace, m00, m11, m22)
+    if largest == trace:
+        q = (m21 - m12, m02 - m20, m10 - m01, 1.0 + trace)
+    elif largest == m00:
+        q = (1.0 + m00 - m11 - m22, m01 + m10, m02 + m20, m21 - m12)
+    elif largest == m11:
+        q = (m01 + m10, 1.0 - m00 + m11 - m22, m12 + m21, m02 - m20)
+    else:
+        q = (m02 + m20, m12 + m21, 1.0 - m00 - m11 + m22, m10 - m01)
+    scale = (1.0 if q[3] >= 0 else -1.0) / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return q[0] * scale, q[1] * scale, q[2] * scale, q[3] * scale
+
+
 def _transform(
     stamp: Timestamp, parent: str, child: str, rotation: np.ndarray, translation: np.ndarray
 ) -> FrameTransform:
-    qx, qy, qz, qw = matrix_to_quaternion(rotation).tolist()
+    qx, qy, qz, qw = _quaternion(rotation)
     tx, ty, tz = translation.tolist()
     return FrameTransform(
         timestamp=stamp,
@@ -435,16 +462,13 @@ def image_annotations(
 # 3D scene
 
 
-def _add_hand_layer(
-    update: SceneUpdate, stamp: Timestamp, frame_id: str, layer: str, points: np.ndarray | None
-) -> None:
+def _add_hand_layer(update: SceneUpdate, stamp: Timestamp, frame_id: str, layer: str, points: np.ndarray) -> None:
     entity_id = HAND_ENTITY_IDS[layer]
-    finite = None if points is None else np.isfinite(points).all(axis=1)
-    if finite is None or not finite.any():
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.any():
         # Without this, the layer's previous entity (lifetime 0) would stay on screen.
         update.deletions.add(timestamp=stamp, type=SceneEntityDeletion.MATCHING_ID, id=entity_id)
         return
-    assert points is not None
     joints = points[finite]
     entity = update.entities.add(timestamp=stamp, frame_id=frame_id, id=entity_id, frame_locked=False)
     entity.lifetime.SetInParent()  # an explicit zero: persist until replaced or deleted
@@ -509,7 +533,7 @@ def hand_scene(
     frame_id = _frame_id(frame_id, "frame_id")
     update = SceneUpdate()
     for layer, points in (("fit", fitted), ("triangulated", triangulated), ("truth", truth)):
-        array = None if points is None else _array(points, (N_KEYPOINTS, 3), f"{layer} keypoints")
+        array = _NO_POINTS if points is None else _array(points, (N_KEYPOINTS, 3), f"{layer} keypoints")
         _add_hand_layer(update, stamp, frame_id, layer, array)
     return update
 

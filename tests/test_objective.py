@@ -44,7 +44,9 @@ def test_error_is_the_weighted_sum_of_squared_distances():
     residuals = hand_residuals(MODEL, rotation, translation, angles, observed, weights)
     np.testing.assert_allclose(residuals, truth - observed, atol=1e-15)
     expected = np.sum(weights * np.sum((truth - observed) ** 2, axis=-1), axis=-1)
-    np.testing.assert_allclose(hand_error(MODEL, rotation, translation, angles, observed, weights), expected, rtol=1e-12)
+    np.testing.assert_allclose(
+        hand_error(MODEL, rotation, translation, angles, observed, weights), expected, rtol=1e-12
+    )
 
 
 def test_single_displaced_keypoint():
