@@ -19,10 +19,12 @@ $(VENV)/.test-extras: $(BIN)/mvcap
 
 demo: $(BIN)/mvcap
 	$(BIN)/mvcap info sample_logs/demo.mcap
+	$(BIN)/mvcap process sample_logs/demo.mcap -o runs/demo
+	@echo "demo: open runs/demo/run.mcap in Foxglove or Lichtblick with runs/demo/layout.json (README)"
 	@# Re-simulate the bundled sample from its documented command line and check it is bit-identical.
-	$(BIN)/mvcap simulate -o runs/demo/resimulated.mcap --frames 360 --fps 30 --seed 0 --images \
+	$(BIN)/mvcap simulate -o runs/resimulated/demo.mcap --frames 360 --fps 30 --seed 0 --images \
 		--rig calib/sample_rig_truth.yaml
-	cmp runs/demo/resimulated.mcap sample_logs/demo.mcap && echo "demo: re-simulated session is bit-identical"
+	cmp runs/resimulated/demo.mcap sample_logs/demo.mcap && echo "demo: re-simulated session is bit-identical"
 
 test: $(VENV)/.test-extras
 	$(BIN)/ruff check .

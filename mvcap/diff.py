@@ -93,6 +93,7 @@ MAX_LISTED_KEYS = 20
 #: Example leaf differences kept per topic.
 MAX_EXAMPLES = 10
 
+_HISTOGRAM_BATCH = 65_536  # values buffered before they are binned (approximate median)
 _TEXT_EXAMPLES = 5  # example differences per topic in the text report (all MAX_EXAMPLES in JSON)
 _KEY_NAMES = {"frame": "frame", "log_time": "log time (ns)", "order": "message index", "none": "key"}
 # A topic whose frames are not increasing keeps frame intervals only up to this many (then min/max only).
@@ -132,9 +133,10 @@ class AbsDiffStatistics:
     each of them is replaced by the geometric centre of its bin, ``2 ** ((i + 0.5) / S)`` for bin
     ``i = floor(S log2 v)``, so it is off by a factor within ``2 ** (+-1 / (2 S))``; zeros and
     infinities are exact. The estimate of the median (a mean of two non-negative values) therefore has
-    a relative error of at most ``2 ** (1 / (2 S)) - 1`` (0.54 % for ``S = 64``). Memory: at most
-    ``exact_limit`` floats, then one counter per occupied bin (a few thousand for differences spanning
-    tens of orders of magnitude; never more than ``2100 S``). Deterministic: no sampling.
+    a relative error of at most ``2 ** (1 / (2 S)) - 1`` (0.54 % for ``S = 64``). Memory: a buffer of
+    at most ``max(exact_limit, 65536)`` floats, plus one counter per occupied bin (a few thousand for
+    differences spanning tens of orders of magnitude; never more than ``2100 S``). Deterministic: no
+    sampling.
     """
 
     def __init__(self, exact_limit: int = MEDIAN_EXACT_LIMIT, bins_per_octave: int = MEDIAN_BINS_PER_OCTAVE) -> None:
@@ -144,7 +146,11 @@ class AbsDiffStatistics:
         self.bins_per_octave = bins_per_octave
         self.count = 0
         self.max = -math.inf
-        self._exact: np.ndarray | None = np.empty(min(1024, max(exact_limit, 1)))  # values: [:count]
+        self._exact = True
+        # Exact mode: every value so far. Histogram mode: values not yet binned (binning in batches is
+        # much cheaper than per message).
+        self._buffer = np.empty(min(1024, max(exact_limit, 1)))
+        self._buffered = 0
         self._zeros = 0
         self._infinities = 0
         self._bins: dict[int, int] = {}
@@ -152,7 +158,7 @@ class AbsDiffStatistics:
     @property
     def exact(self) -> bool:
         """True while :meth:`median` is exact (no more than ``exact_limit`` values so far)."""
-        return self._exact is not None
+        return self._exact
 
     def add(self, values: np.ndarray) -> None:
         """Add absolute differences, shape (N,), non-negative (NaN is not allowed)."""
@@ -161,20 +167,28 @@ class AbsDiffStatistics:
             return
         if np.isnan(values).any() or (values < 0).any():
             raise ValueError("absolute differences must be non-negative numbers")
-        start = self.count
         self.count += values.size
         self.max = max(self.max, float(values.max()))
-        if self._exact is not None:
-            if self.count <= self.exact_limit:
-                if self.count > self._exact.size:
-                    grown = np.empty(min(self.exact_limit, max(2 * self._exact.size, self.count)))
-                    grown[:start] = self._exact[:start]
-                    self._exact = grown
-                self._exact[start : self.count] = values
-                return
-            values = np.concatenate([self._exact[:start], values])
-            self._exact = None
-        self._count_in_bins(values)
+        if self._exact and self.count > self.exact_limit:
+            self._exact = False
+            self._flush()
+        capacity = max(self.exact_limit, _HISTOGRAM_BATCH)
+        if self._buffered + values.size > self._buffer.size:
+            if not self._exact and self._buffered + values.size > capacity:
+                self._flush()
+                if values.size > capacity:
+                    self._count_in_bins(values)
+                    return
+            grown = np.empty(min(capacity, max(2 * self._buffer.size, self._buffered + values.size)))
+            grown[: self._buffered] = self._buffer[: self._buffered]
+            self._buffer = grown
+        self._buffer[self._buffered : self._buffered + values.size] = values
+        self._buffered += values.size
+
+    def _flush(self) -> None:
+        if self._buffered:
+            self._count_in_bins(self._buffer[: self._buffered])
+            self._buffered = 0
 
     def _count_in_bins(self, values: np.ndarray) -> None:
         zero = values == 0
@@ -191,8 +205,9 @@ class AbsDiffStatistics:
         """Median of the values added (None when there are none); see the class notes for accuracy."""
         if self.count == 0:
             return None
-        if self._exact is not None:
-            return float(np.median(self._exact[: self.count]))
+        if self._exact:
+            return float(np.median(self._buffer[: self._buffered]))
+        self._flush()
         lower, upper = (self.count - 1) // 2, self.count // 2
         return 0.5 * (self._order_statistic(lower) + self._order_statistic(upper))
 

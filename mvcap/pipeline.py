@@ -51,6 +51,7 @@ from mvcap.stages import (
     SLOTS,
     STAGE_CLASSES,
     STATE,
+    SYNC_FRAMES,
     AlternatingSolveStage,
     ParameterError,
     Stage,
@@ -368,6 +369,9 @@ class RunWriter:
         inliers = outputs["/pose/palm"]["inliers"]
         rotations = quaternions_to_matrices(state["rotation"])
         projected = np.moveaxis(self.rig.project(state["keypoints"]), 0, 1)  # (B, C, 21, 2)
+        # Each camera's annotations carry that camera's capture time, the log time of its image.
+        sync = outputs.get(SYNC_FRAMES.topic)
+        camera_times = sync["camera_times_ns"] if sync is not None else None
         for i, time_ns in enumerate(state["timestamp_ns"].tolist()):
             solved = bool(state["solved"][i])
             if solved:
@@ -376,11 +380,13 @@ class RunWriter:
                 self.mcap.write_protobuf("/tf", transforms, time_ns)
             outlier = ~inliers[i] & np.isfinite(points3d["points"][i, :, 0]) if solved else None
             for c, name in enumerate(self.rig.names):
+                camera_time = int(camera_times[i, c]) if camera_times is not None and camera_times[i, c] >= 0 \
+                    else time_ns
                 self.mcap.write_protobuf(
                     f"/{name}/annotations",
-                    viz.image_annotations(time_ns, name, detections[i, c], projected[i, c] if solved else None,
+                    viz.image_annotations(camera_time, name, detections[i, c], projected[i, c] if solved else None,
                                           outlier),
-                    time_ns,
+                    camera_time,
                 )
             self.mcap.write_protobuf("/hand/scene", viz.hand_scene(
                 time_ns, state["keypoints"][i] if solved else None, points3d["points"][i],
@@ -651,6 +657,9 @@ def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Sta
     for stage in stages:
         stage.finish()
     writer.mcap.close()
+    from mvcap.viz import save_foxglove_layout
+
+    save_foxglove_layout(out / "layout.json", rig.names)
     summary.interrupted = interrupted
     summary.wall_time_s = time.perf_counter() - started
     summary.stage_time_s = {slot: round(seconds, 3) for slot, seconds in timings.items()}
@@ -701,7 +710,7 @@ def _write_manifest(out: Path, source: RunInput, rig: Rig, pipeline: Pipeline, s
         "wall_time_s": round(summary.wall_time_s, 3),
         "stage_wall_time_s": summary.stage_time_s,
         "stage_summaries": summary.stage_summaries,
-        "outputs": ["run.mcap", "hand.csv", "run.log", "manifest.yaml"],
+        "outputs": ["run.mcap", "hand.csv", "layout.json", "run.log", "manifest.yaml"],
     }
     (out / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False), encoding="utf-8")
 

@@ -163,6 +163,8 @@ def _recorded_input(reader: McapReader, run_mcap: Path, stages: Sequence[Stage],
         raise MvcapError(f"{run_mcap}: the run holds no {', '.join(missing)} to replay from")
     whole_run = [t for t in needed if t == "/hand_model/model"]
     per_frame = [t for t in needed if t not in whole_run]
+    if "/sync/frames" in available and "/sync/frames" not in produced and "/sync/frames" not in per_frame:
+        per_frame.append("/sync/frames")  # per-camera capture times, for the image annotations
     recorded = {topic: TOPICS[topic].batch([m for _, _, m in reader.iter_messages([topic])], n_cameras,
                                            str(run_mcap)) for topic in whole_run}
     # Copied unchanged: images, ground truth, and every stage topic no re-run stage writes.

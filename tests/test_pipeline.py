@@ -95,7 +95,7 @@ def test_overrides():
 
 
 def test_run_folder_contents(run: Path):
-    assert sorted(p.name for p in run.iterdir()) == ["hand.csv", "manifest.yaml", "run.log", "run.mcap"]
+    assert sorted(p.name for p in run.iterdir()) == ["hand.csv", "layout.json", "manifest.yaml", "run.log", "run.mcap"]
     assert not list(run.parent.glob(".*tmp*"))  # the temporary folder was renamed
     manifest = yaml.safe_load((run / "manifest.yaml").read_text())
     assert manifest["frames_total"] == 90 and manifest["frames_solved"] >= 85
@@ -365,3 +365,13 @@ def test_rotation_helpers_keep_nan_rows():
     rotations = quaternions_to_matrices(q)
     np.testing.assert_array_equal(rotations[0], np.eye(3))
     assert np.all(np.isnan(rotations[1]))
+
+
+def test_run_format_documents_every_topic_and_field():
+    from mvcap.stages import TOPICS
+
+    text = (REPO / "docs" / "run-format.md").read_text()
+    for spec in TOPICS.values():
+        assert f"`{spec.topic}` — `{spec.schema_name}`" in text
+        for field in spec.fields:
+            assert f"| `{field.name}` |" in text, (spec.topic, field.name)
