@@ -126,6 +126,9 @@ class Camera:
         t = _as_float_array(self.t, (3,), f"{what}: t")
         for name, value in (("image_size", size), ("K", K), ("dist", dist), ("R", R), ("t", t)):
             if isinstance(value, np.ndarray):
+                # Own C-contiguous copies: BLAS rounds differently for other layouts, and the same camera
+                # must give the same bits however it was built (replay compares bytes).
+                value = np.array(value, dtype=np.float64, order="C")
                 value.setflags(write=False)
             object.__setattr__(self, name, value)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -300,6 +301,33 @@ def _run_replay(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
+# mvcap diff
+
+
+def _add_diff(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "diff",
+        help="compare two runs (or any two MCAP files) topic by topic",
+        description="Compare two MCAP files numerically, topic by topic. Exit code 0 when equal within the "
+        "tolerance, 1 when not, 2 on bad input.",
+    )
+    parser.add_argument("a", type=Path, help="first file")
+    parser.add_argument("b", type=Path, help="second file")
+    parser.add_argument("--topics", action="append", metavar="GLOB", help="only topics matching (repeatable)")
+    parser.add_argument("--atol", type=float, default=0.0, help="absolute tolerance for numbers (default 0: exact)")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.set_defaults(handler=_run_diff)
+
+
+def _run_diff(args: argparse.Namespace) -> int:
+    from mvcap.diff import diff_files, format_report
+
+    report = diff_files(args.a, args.b, topics=args.topics, atol=args.atol)
+    print(json.dumps(report.to_dict(), indent=2) if args.json else format_report(report))
+    return 0 if report.equal else 1
+
+
+# --------------------------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -311,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only on stderr")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_process, _add_replay, _add_simulate, _add_simulate_boards, _add_info):
+    for add in (_add_process, _add_replay, _add_diff, _add_simulate, _add_simulate_boards, _add_info):
         add(subparsers)
     return parser
 
@@ -339,6 +367,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mvcap: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. `head`, which closed it: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -95,6 +95,7 @@ MAX_EXAMPLES = 10
 
 _HISTOGRAM_BATCH = 65_536  # values buffered before they are binned (approximate median)
 _TEXT_EXAMPLES = 5  # example differences per topic in the text report (all MAX_EXAMPLES in JSON)
+_TEXT_KEYS = 10  # keys per list in the text report (MAX_LISTED_KEYS in JSON)
 _KEY_NAMES = {"frame": "frame", "log_time": "log time (ns)", "order": "message index", "none": "key"}
 # A topic whose frames are not increasing keeps frame intervals only up to this many (then min/max only).
 _MAX_FRAME_INTERVALS = 1_000_000
@@ -542,10 +543,20 @@ def _is_null(value: Any) -> bool:
 
 @dataclass
 class _NumericBlock:
-    """A list of numbers, or of equal-length rows of numbers, with nulls; see :func:`_numeric_block`."""
+    """A list of numbers, or of null or equal-shape rows of numbers; see :func:`_numeric_block`."""
 
     values: np.ndarray  # (N,) or (N, K) float64, NaN where null
     null_rows: np.ndarray  # (N,) bool: the whole row is null (always False for a 1-D block)
+    columns: tuple[str, ...] | None = None  # field names when the rows are dicts (e.g. protobuf Point2)
+
+    def compatible(self, other: _NumericBlock) -> bool:
+        return self.values.shape == other.values.shape and self.columns == other.columns
+
+    def index_path(self, index: tuple[int, ...]) -> tuple[int | str, ...]:
+        """Path components of an element, e.g. ``(3, "x")`` for row 3 of a block of dicts."""
+        if self.columns is None or len(index) < 2:
+            return index
+        return (index[0], self.columns[index[1]])
 
 
 _NUMERIC_KINDS = frozenset((float, int, type(None)))
@@ -563,18 +574,29 @@ def _numbers_as_float(values: list, kinds: set[type]) -> np.ndarray | None:
 
 
 def _numeric_block(value: list) -> _NumericBlock | None:
-    """``value`` as numbers when it is a list of numbers/nulls, or of null or equal-length such rows.
+    """``value`` as numbers, when it is a list of numbers/nulls or of rows of them.
 
-    None otherwise (booleans, strings, dicts, ragged or deeper rows, integers beyond 2**53): those
-    take the exact leaf-by-leaf walk. Type checks run over ``map(type, ...)`` in C, not per leaf in Python.
+    Rows may be lists of one length or dicts with the same keys in the same order (such as
+    ``{"x", "y"}`` points), and may be null. None otherwise (booleans, strings, ragged or nested
+    rows, integers beyond 2**53): those take the exact leaf-by-leaf walk. Type checks run over
+    ``map(type, ...)`` in C rather than per leaf in Python.
     """
     kinds = set(map(type, value))
     if kinds <= _NUMERIC_KINDS:
         array = _numbers_as_float(value, kinds)
         return None if array is None else _NumericBlock(array, np.zeros(len(value), dtype=bool))
-    if not kinds <= {list, type(None)}:
+    columns = None
+    if kinds <= {list, type(None)}:
+        rows = [row for row in value if row is not None]
+    elif kinds <= {dict, type(None)}:
+        dicts = [row for row in value if row is not None]
+        layouts = set(map(tuple, dicts))
+        if len(layouts) != 1:
+            return None
+        columns = layouts.pop()
+        rows = [list(row.values()) for row in dicts]
+    else:
         return None
-    rows = [row for row in value if row is not None]
     lengths = set(map(len, rows))
     if len(lengths) != 1:
         return None
@@ -583,12 +605,15 @@ def _numeric_block(value: list) -> _NumericBlock | None:
         return None
     width = lengths.pop()
     null_rows = np.fromiter((row is None for row in value), dtype=bool, count=len(value))
-    empty = [None] * width
-    array = _numbers_as_float([empty if row is None else row for row in value], inner_kinds)
-    return None if array is None else _NumericBlock(array.reshape(len(value), width), null_rows)
+    if null_rows.any():
+        empty = [None] * width
+        filled = iter(rows)
+        rows = [empty if row is None else next(filled) for row in value]
+    array = _numbers_as_float(rows, inner_kinds)
+    return None if array is None else _NumericBlock(array.reshape(len(value), width), null_rows, columns)
 
 
-def _path_text(node: tuple | None, suffix: Sequence[int] = ()) -> str:
+def _path_text(node: tuple | None, suffix: Sequence[int | str] = ()) -> str:
     """``points[3][2]``-style text of a path node ``(parent, component)`` plus trailing indexes."""
     components: list[str | int] = []
     while node is not None:
@@ -669,7 +694,7 @@ class _TopicComparison:
         scalar_paths: list[tuple | None] = []
         scalar_diffs: list[float] = []
         scalar_values: list[tuple[Any, Any]] = []
-        arrays: list[tuple[tuple | None, np.ndarray, np.ndarray, np.ndarray]] = []  # path, a, b, |a-b|
+        arrays: list[tuple[tuple | None, _NumericBlock, _NumericBlock, np.ndarray]] = []  # path, a, b, |a-b|
         stack: list[tuple[tuple | None, Any, Any]] = [(None, a, b)]
         want_examples = len(self.examples) < MAX_EXAMPLES
         while stack:
@@ -696,7 +721,7 @@ class _TopicComparison:
                 if len(x) == len(y) and len(x) >= _ARRAY_MIN_LENGTH:
                     x_block = _numeric_block(x)
                     y_block = _numeric_block(y) if x_block is not None else None
-                    if y_block is not None and x_block.values.shape == y_block.values.shape:
+                    if y_block is not None and x_block.compatible(y_block):
                         differences += self._compare_blocks(key, path, x_block, y_block, arrays)
                         continue
                 for index in range(max(len(x), len(y)) - 1, -1, -1):
@@ -753,7 +778,7 @@ class _TopicComparison:
         path: tuple | None,
         x_block: _NumericBlock,
         y_block: _NumericBlock,
-        arrays: list[tuple[tuple | None, np.ndarray, np.ndarray, np.ndarray]],
+        arrays: list[tuple[tuple | None, _NumericBlock, _NumericBlock, np.ndarray]],
     ) -> int:
         """Nulls of two same-shape numeric blocks; their differences go to ``arrays``. Null mismatches."""
         x, y = x_block.values, y_block.values
@@ -764,17 +789,20 @@ class _TopicComparison:
         self.null_vs_value += mismatches
         if mismatches and len(self.examples) < MAX_EXAMPLES:
             width = x.shape[1] if x.ndim == 2 else 0
+            present = f"{{{width} fields}}" if x_block.columns is not None else f"[{width} items]"
             for row in np.flatnonzero(one_null_row)[: MAX_EXAMPLES - len(self.examples)].tolist():
-                x_row = None if x_block.null_rows[row] else f"[{width} items]"
-                y_row = None if y_block.null_rows[row] else f"[{width} items]"
+                x_row = None if x_block.null_rows[row] else present
+                y_row = None if y_block.null_rows[row] else present
                 self._example(key, _path_text(path, (row,)), "null", x_row, y_row)
             for index in np.argwhere(one_null)[: max(0, MAX_EXAMPLES - len(self.examples))]:
                 at = tuple(index.tolist())
-                self._example(key, _path_text(path, at), "null", _nan_none(x[at]), _nan_none(y[at]))
+                self._example(
+                    key, _path_text(path, x_block.index_path(at)), "null", _nan_none(x[at]), _nan_none(y[at])
+                )
         with np.errstate(invalid="ignore"):
             diff = np.where(x == y, 0.0, np.abs(x - y))  # x == y first: equal infinities differ by 0
         diff[x_null | y_null] = np.nan
-        arrays.append((path, x, y, diff))
+        arrays.append((path, x_block, y_block, diff))
         return mismatches
 
     def _numeric(
@@ -783,7 +811,7 @@ class _TopicComparison:
         scalar_paths: list[tuple | None],
         scalar_diffs: list[float],
         scalar_values: list[tuple[Any, Any]],
-        arrays: list[tuple[tuple | None, np.ndarray, np.ndarray, np.ndarray]],
+        arrays: list[tuple[tuple | None, _NumericBlock, _NumericBlock, np.ndarray]],
     ) -> int:
         """Feed one message's numeric differences to the statistics; the count beyond atol."""
         atol = self.atol
@@ -804,7 +832,8 @@ class _TopicComparison:
                 self.max_at = LeafDifference(
                     key, _path_text(scalar_paths[best]), "numeric", _preview(x), _preview(y), self._max
                 )
-        for path, x_array, y_array, diff in arrays:
+        for path, x_block, y_block, diff in arrays:
+            x_array, y_array = x_block.values, y_block.values
             valid = diff[~np.isnan(diff)]
             if valid.size == 0:
                 continue
@@ -816,13 +845,23 @@ class _TopicComparison:
                 for index in np.argwhere(beyond)[: MAX_EXAMPLES - len(self.examples)]:
                     at = tuple(index.tolist())
                     self._example(
-                        key, _path_text(path, at), "numeric", float(x_array[at]), float(y_array[at]), float(diff[at])
+                        key,
+                        _path_text(path, x_block.index_path(at)),
+                        "numeric",
+                        float(x_array[at]),
+                        float(y_array[at]),
+                        float(diff[at]),
                     )
             if valid.max() > self._max:
                 at = tuple(int(i) for i in np.unravel_index(int(np.nanargmax(diff)), diff.shape))
                 self._max = float(diff[at])
                 self.max_at = LeafDifference(
-                    key, _path_text(path, at), "numeric", float(x_array[at]), float(y_array[at]), self._max
+                    key,
+                    _path_text(path, x_block.index_path(at)),
+                    "numeric",
+                    float(x_array[at]),
+                    float(y_array[at]),
+                    self._max,
                 )
         if pieces:
             self.statistics.add(np.concatenate(pieces) if len(pieces) > 1 else pieces[0])
@@ -1248,8 +1287,9 @@ def _number(value: float | None, exact: bool = True) -> str:
 
 
 def _keys(count: int, keys: list[int]) -> str:
-    listed = ", ".join(str(key) for key in keys)
-    return listed + (f", ... ({count} in all)" if count > len(keys) else "")
+    shown = keys[:_TEXT_KEYS]
+    listed = ", ".join(str(key) for key in shown)
+    return listed + (f", ... ({count} in all)" if count > len(shown) else "")
 
 
 def format_report(report: DiffReport) -> str:

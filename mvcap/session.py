@@ -25,12 +25,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
-from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
-from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from mvcap.camera import CalibrationError, Camera, Rig
@@ -430,38 +425,6 @@ def _nullable_rows(points: np.ndarray) -> list[list[float] | None]:
     return [None if gone else row for row, gone in zip(rows, missing.tolist(), strict=True)]
 
 
-def _calibration_message(camera: Camera, log_time_ns: int) -> CameraCalibration:
-    if camera.dist.size == 8:
-        model, coefficients = "rational_polynomial", camera.dist
-    else:  # 0, 4 or 5 coefficients: plumb_bob always carries 5
-        model, coefficients = "plumb_bob", camera.dist8[:5]
-    projection = np.hstack([camera.K, np.zeros((3, 1))])
-    return CameraCalibration(
-        timestamp=_timestamp(log_time_ns),
-        frame_id=camera.name,
-        width=camera.width,
-        height=camera.height,
-        distortion_model=model,
-        D=coefficients.tolist(),
-        K=camera.K.ravel().tolist(),
-        R=np.eye(3).ravel().tolist(),
-        P=projection.ravel().tolist(),
-    )
-
-
-def _camera_transform(camera: Camera, log_time_ns: int) -> FrameTransform:
-    """The camera's pose in the world: p_world = R^T p_cam + centre."""
-    x, y, z, w = matrix_to_quaternion(camera.R.T).tolist()
-    cx, cy, cz = camera.center.tolist()
-    return FrameTransform(
-        timestamp=_timestamp(log_time_ns),
-        parent_frame_id=WORLD_FRAME,
-        child_frame_id=camera.name,
-        translation=Vector3(x=cx, y=cy, z=cz),
-        rotation=Quaternion(x=x, y=y, z=z, w=w),
-    )
-
-
 class SessionWriter:
     """Write a session MCAP atomically (the file appears only when closed without an exception).
 
@@ -524,19 +487,18 @@ class SessionWriter:
         log_time_ns : int
             Log time of these messages: the first frame's capture time, or 0.
         """
+        from mvcap.viz import camera_calibration, rig_transforms  # viz builds on this module's frame names
+
         for camera in rig.cameras:
             _check_camera_name(camera.name)
             metadata = {} if camera.rms_px is None else {RMS_METADATA_KEY: repr(float(camera.rms_px))}
             self._writer.write_protobuf(
                 calibration_topic(camera.name),
-                _calibration_message(camera, log_time_ns),
+                camera_calibration(camera, log_time_ns),
                 log_time_ns,
                 channel_metadata=metadata,
             )
-        transforms = FrameTransforms(
-            transforms=[_camera_transform(camera, log_time_ns) for camera in rig.cameras]
-        )
-        self._writer.write_protobuf(TF_TOPIC, transforms, log_time_ns)
+        self._writer.write_protobuf(TF_TOPIC, rig_transforms(rig, log_time_ns), log_time_ns)
 
     def _write_json(self, topic: str, schema_name: str, obj: dict, log_time_ns: int) -> None:
         self._writer.write_json(topic, schema_name, JSON_SCHEMAS[schema_name], obj, log_time_ns)

@@ -15,6 +15,9 @@ from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -84,6 +87,18 @@ def messages_of_frame(frame: int) -> dict[str, Any]:
         ]
     )
     image = CompressedImage(timestamp=stamp, frame_id="cam0", format="jpeg", data=bytes([frame % 256]) * 64)
+    pixels = 500.0 + 2_000.0 * points[:, :2]
+    annotations = ImageAnnotations(
+        points=[
+            PointsAnnotation(
+                timestamp=stamp,
+                type=PointsAnnotation.Type.LINE_STRIP,
+                points=[Point2(x=u, y=v) for u, v in pixels],
+                outline_color=Color(g=1.0, a=1.0),
+                thickness=2.0,
+            )
+        ]
+    )
     return {
         "/hand/keypoints3d": {"frame": frame, "points": points.tolist()},
         "/hand/state": {
@@ -97,6 +112,7 @@ def messages_of_frame(frame: int) -> dict[str, Any]:
         "/viz/scene": scene,
         "/tf": transforms,
         "/cam0/image": image,
+        "/cam0/annotations": annotations,
     }
 
 
@@ -147,10 +163,12 @@ def test_identical_files_are_equal(tmp_path: Path, reference: Path) -> None:
     report = diff_files(reference, copy)
     assert report.equal
     assert [item.topic for item in report.topics] == sorted(
-        ["/hand/keypoints3d", "/hand/state", "/hand/error", "/viz/scene", "/tf", "/cam0/image", "/metrics"]
+        ["/hand/keypoints3d", "/hand/state", "/hand/error", "/viz/scene", "/tf", "/cam0/image", "/cam0/annotations",
+         "/metrics"]
     )
     modes = {item.topic: item.match for item in report.topics}
     assert modes == {
+        "/cam0/annotations": "log_time",
         "/cam0/image": "log_time",
         "/hand/error": "frame",
         "/hand/keypoints3d": "frame",
@@ -168,8 +186,10 @@ def test_identical_files_are_equal(tmp_path: Path, reference: Path) -> None:
     assert image.bytes_compared == FRAMES and image.bytes_differing_messages == 0
     # 21 spheres x (position 3 + orientation 4 + size 3 + colour 4) + entity timestamp (2) per frame.
     assert topic(report, "/viz/scene").leaves_compared == FRAMES * (21 * 14 + 2)
+    # timestamp (2) + 21 points x (x, y) + outline colour (4) + thickness
+    assert topic(report, "/cam0/annotations").leaves_compared == FRAMES * (2 + 42 + 4 + 1)
     text = format_report(report)
-    assert "equal: 7 topics" in text and "DIFFERENT" not in text
+    assert "equal: 8 topics" in text and "DIFFERENT" not in text
     assert json.loads(json.dumps(report.to_dict(), allow_nan=False))["equal"] is True
     assert report.peak_held_messages <= 1
 
@@ -180,8 +200,9 @@ def test_shifted_log_times_pair_by_frame_and_order(tmp_path: Path, reference: Pa
     report = diff_files(reference, shifted)
     assert report.equal, format_report(report)
     assert topic(report, "/hand/state").match == "frame"
-    assert {topic(report, name).match for name in ("/tf", "/viz/scene", "/cam0/image", "/metrics")} == {"order"}
-    assert report.peak_held_messages <= 7  # at most about one frame's messages wait for their partners
+    assert {topic(report, name).match for name in ("/tf", "/viz/scene", "/cam0/image", "/cam0/annotations",
+                                                   "/metrics")} == {"order"}
+    assert report.peak_held_messages <= 8  # at most about one frame's messages wait for their partners
 
 
 def test_output_is_deterministic(tmp_path: Path, reference: Path) -> None:
@@ -224,7 +245,7 @@ def test_known_difference_gives_exact_max_median_and_frames(tmp_path: Path, refe
     assert points.null_vs_value == points.missing_fields == points.value_mismatches == 0
     assert all(item.equal for item in report.topics if item.topic != "/hand/keypoints3d")
     text = format_report(report)
-    assert "DIFFERENT: 1 of 7 topics differ" in text
+    assert "DIFFERENT: 1 of 8 topics differ" in text
     assert "differing messages (2 of 12): 5, 7" in text
     assert f"at frame {worst} points[3][2]" in text
 
@@ -265,6 +286,9 @@ def test_protobuf_and_bytes_differences(tmp_path: Path, reference: Path) -> None
         if topic_name == "/viz/scene" and frame == 9:
             message.entities[0].spheres[4].color.g = 0.25
             message.entities[0].id = "hand2"
+        if topic_name == "/cam0/annotations" and frame == 3:
+            message.points[0].points[7].y += 0.75
+            message.points[0].type = PointsAnnotation.Type.POINTS
         return message
 
     report = diff_files(reference, write_run(tmp_path / "b.mcap", edit=edit))
@@ -281,6 +305,14 @@ def test_protobuf_and_bytes_differences(tmp_path: Path, reference: Path) -> None
     assert scene.max_abs_diff == 0.25  # colour g: unset (0) in A
     assert scene.max_abs_diff_at is not None and scene.max_abs_diff_at.path == "entities[0].spheres[4].color.g"
     assert scene.value_mismatches == 1 and scene.differing_messages == 1
+    annotations = topic(report, "/cam0/annotations")
+    y = 500.0 + 2_000.0 * base_points(3)[7, 1]
+    assert annotations.max_abs_diff == abs((y + 0.75) - y)
+    assert annotations.max_abs_diff_at is not None and annotations.max_abs_diff_at.path == "points[0].points[7].y"
+    assert [(e.path, e.kind, e.a, e.b) for e in annotations.examples] == [
+        ("points[0].type", "value", "LINE_STRIP", "POINTS"),  # enums compare by name
+        ("points[0].points[7].y", "numeric", y, y + 0.75),
+    ]
     assert "bytes differ in 1 messages" in format_report(report)
 
 
@@ -431,7 +463,7 @@ def test_topic_globs_select_topics(tmp_path: Path, reference: Path) -> None:
     ]
     with pytest.raises(DiffError, match="'/HAND/\\*' matches none"):  # case-sensitive
         diff_files(reference, other, topics=["/HAND/*"])
-    with pytest.raises(DiffError, match="--topics '/nope/\\*' matches none of the 8 topics"):
+    with pytest.raises(DiffError, match="--topics '/nope/\\*' matches none of the 9 topics"):
         diff_files(reference, other, topics=["/hand/*", "/nope/*"])
     with pytest.raises(DiffError, match="--topics"):
         diff_files(reference, other, topics=[""])
@@ -482,7 +514,7 @@ def test_cli_exit_codes(tmp_path: Path, reference: Path) -> None:
 
     other = write_run(tmp_path / "b.mcap", edit=bump_point({5, 7}))
     same = run(str(reference), str(reference))
-    assert same.returncode == 0 and "equal: 7 topics" in same.stdout
+    assert same.returncode == 0 and "equal: 8 topics" in same.stdout
     different = run(str(reference), str(other))
     assert different.returncode == 1 and "DIFFERENT" in different.stdout
     assert run(str(reference), str(other), "--atol", "0.01").returncode == 0
@@ -578,3 +610,36 @@ def test_abs_diff_statistics() -> None:
     assert AbsDiffStatistics().median() is None
     with pytest.raises(ValueError):
         AbsDiffStatistics().add(np.array([np.nan]))
+
+
+def test_vectorised_and_leaf_walks_agree(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Long numeric lists (with nulls, null rows, dict rows) are compared as arrays; the result is the walk's."""
+    rng = np.random.default_rng(11)
+
+    def random_list(shape_kind: int) -> list:
+        if shape_kind == 0:
+            values: list = rng.normal(size=24).tolist()
+        elif shape_kind == 1:
+            values = rng.normal(size=(24, 3)).tolist()
+        else:
+            columns = zip(rng.normal(size=24).tolist(), rng.integers(0, 9, 24).tolist(), strict=True)
+            values = [{"x": u, "y": v} for u, v in columns]
+        for index in rng.choice(24, 3, replace=False).tolist():
+            values[index] = None
+        if shape_kind == 1:
+            values[int(rng.integers(24))] = [None, 1.0, None]
+        return values
+
+    for name in ("a", "b"):
+        with McapWriter(tmp_path / f"{name}.mcap") as writer:
+            for frame in range(30):
+                writer.write_json("/v", "mvcap.V", ANY_SCHEMA,
+                                  {"frame": frame, **{f"l{kind}": random_list(kind) for kind in range(3)}}, frame)
+    fast = topic(diff_files(tmp_path / "a.mcap", tmp_path / "b.mcap", atol=0.5), "/v")
+    monkeypatch.setattr("mvcap.diff._ARRAY_MIN_LENGTH", 10**9)
+    slow = topic(diff_files(tmp_path / "a.mcap", tmp_path / "b.mcap", atol=0.5), "/v")
+    fields = ("leaves_compared", "max_abs_diff", "median_abs_diff", "leaves_over_atol", "differing_keys",
+              "null_vs_value", "missing_fields", "value_mismatches")
+    assert {f: getattr(fast, f) for f in fields} == {f: getattr(slow, f) for f in fields}
+    assert fast.max_abs_diff_at == slow.max_abs_diff_at
+    assert fast.null_vs_value > 0 and fast.leaves_over_atol > 0 and fast.leaves_compared > 30 * 100
