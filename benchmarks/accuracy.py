@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import machine, table, update_section
 from mvcap.mcap_io import McapReader
 from mvcap.pipeline import load_pipeline, process_session
+
+from _report import machine, table, update_section
 
 REPO = Path(__file__).resolve().parents[1]
 FIGURES = [
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--pipeline", type=Path, action="append",
                         help="pipeline YAML (repeatable; default: the LS baseline and the default pipeline)")
     args = parser.parse_args(argv)
-    pipelines = args.pipeline or [REPO / "pipelines" / "hand_multicam_ls.yaml", REPO / "pipelines" / "hand_multicam.yaml"]
+    pipelines = args.pipeline or [REPO / "pipelines" / name for name in ("hand_multicam_ls.yaml", "hand_multicam.yaml")]
     rows = []
     for path in pipelines:
         values, solved, total = evaluate(args.session, path)

@@ -7,15 +7,15 @@ prints a table and refreshes its section of benchmarks/results.md.
 
 from __future__ import annotations
 
-import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from _report import machine, table, update_section
 from mvcap.simulate import SimulationConfig, simulate_session
+
+from _report import machine, table, update_section
 
 REPO = Path(__file__).resolve().parents[1]
 LENGTHS = (300, 3000)
@@ -57,7 +57,6 @@ def main() -> None:
     )
     print(text)
     update_section("memory", text)
-    del resource
 
 
 if __name__ == "__main__":
