@@ -375,3 +375,15 @@ def test_run_format_documents_every_topic_and_field():
         assert f"`{spec.topic}` — `{spec.schema_name}`" in text
         for field in spec.fields:
             assert f"| `{field.name}` |" in text, (spec.topic, field.name)
+
+
+def test_hand_model_stage_measures_the_subject(run: Path):
+    from mvcap.hand import HandModel
+    from mvcap.stages import HAND_MODEL
+
+    [message] = [m for _, _, m in McapReader(run / "run.mcap").iter_messages([HAND_MODEL.topic])]
+    measured = np.array(message["segments"])
+    # Each triangulated keypoint is off by ~1 mm (1 px at ~0.8 m); the median over ~90 frames of a segment
+    # length is far better than that, so 1 mm bounds the error with room for the 5 % outliers.
+    np.testing.assert_allclose(measured, HandModel.default().segments, atol=1e-3)
+    assert np.min(message["segment_samples"]) >= 50
