@@ -18,13 +18,15 @@ from mvcap.simulate import SimulationConfig, simulate_session
 from _report import machine, table, update_section
 
 REPO = Path(__file__).resolve().parents[1]
-LENGTHS = (300, 3000)
+LENGTHS = (300, 3000, 9000)
 
+# The child's own peak is VmHWM of its address space. Not ru_maxrss: Linux carries that over exec from the
+# forked parent, which here has just simulated the session and would be measured instead.
 CHILD = """
-import resource, sys
+import sys
 from mvcap.pipeline import load_pipeline, process_session
 process_session(sys.argv[1], sys.argv[2], load_pipeline(sys.argv[3]), show_progress=False)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print(next(line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM:")))
 """
 
 
@@ -42,14 +44,15 @@ def main() -> None:
                 capture_output=True, text=True, check=True,
             ).stdout
             wall = time.perf_counter() - started
-            peak_mb = int(output.strip().splitlines()[-1]) / 1024  # ru_maxrss is in KiB on Linux
+            peak_mb = int(output.strip().splitlines()[-1]) / 1024  # VmHWM is in KiB
             peaks.append(peak_mb)
             rows.append([f"{frames:,}", f"{frames / 30 / 60:.1f}", f"{session.stat().st_size / 1e6:.1f}",
                          f"{peak_mb:.0f}", f"{wall:.0f}"])
     growth = peaks[-1] / peaks[0]
     text = (
         "## Memory against session length (`benchmarks/memory.py`)\n\n"
-        f"LS baseline pipeline, 4 cameras, keypoints only; peak RSS of a fresh process per run. Machine: {machine()}."
+        "LS baseline pipeline, 4 cameras, keypoints only; peak RSS (VmHWM) of a fresh process per run. "
+        f"Machine: {machine()}."
         "\n\n" + table(["frames", "minutes at 30 fps", "session MB", "peak RSS MB", "wall s"], rows)
         + f"\n\nPeak memory for {LENGTHS[-1] // LENGTHS[0]}x the frames: {growth:.2f}x. The runner streams the "
         "session in batches of 64 frames; the only whole-session state is the hand model's fixed-size length "

@@ -40,7 +40,7 @@ from mvcap import __version__
 from mvcap.camera import Rig, rig_to_dict
 from mvcap.errors import MvcapError
 from mvcap.files import read_yaml
-from mvcap.mcap_io import McapReader, McapWriter
+from mvcap.mcap_io import McapWriter
 from mvcap.progress import log_to_file, progress
 from mvcap.session import Session, SessionError, keypoints_topic
 from mvcap.stages import (
@@ -478,7 +478,7 @@ class _TruthMatcher:
         return out
 
 
-def check_session(session: Session, calib_source: str | None) -> Rig:
+def check_session(session: Session) -> Rig:
     """The rig to use, or one clear error for sessions that cannot be processed."""
     if session.rig is None:
         raise SessionError(f"{session.path}: no calibration in the session; pass --calib CALIB.yaml")
@@ -515,7 +515,7 @@ def process_session(
     pipeline = pipeline or load_pipeline()
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(session_path)
     session = Session.open(session_path, calib=calib)
-    rig = check_session(session, None)
+    rig = check_session(session)
     input_hash = file_sha256(session_path)
     summary = RunSummary(str(session_path), run_dir)
     if not force and run_is_up_to_date(run_dir, input_hash, pipeline):
@@ -713,13 +713,3 @@ def _write_manifest(out: Path, source: RunInput, rig: Rig, pipeline: Pipeline, s
         "outputs": ["run.mcap", "hand.csv", "layout.json", "run.log", "manifest.yaml"],
     }
     (out / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False), encoding="utf-8")
-
-
-def read_run_metadata(path: Path) -> dict[str, str]:
-    reader = McapReader(path)
-    metadata = reader.metadata().get("mvcap.run")
-    if metadata is None:
-        raise MvcapError(f"{path}: not an mvcap run (no mvcap.run metadata record)")
-    return metadata
-
-
