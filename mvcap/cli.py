@@ -37,6 +37,55 @@ def _load_calib(path: Path | None):
 
 
 # --------------------------------------------------------------------------------------------------
+# mvcap calibrate
+
+
+def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "calibrate",
+        help="calibrate a camera rig (intrinsics and extrinsics) from ChArUco or chessboard images",
+        description="Calibrate every camera of a rig from board images: BOARDS/<cam>/NNNNNN.jpg (frames matched "
+        "by the number in the file name) or BOARDS/<cam>.mp4, and BOARDS/board.yaml (or the board flags).",
+    )
+    parser.add_argument("boards", type=Path, help="folder with one sub-folder (or video) per camera")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write")
+    board = parser.add_argument_group("board (instead of BOARDS/board.yaml)")
+    board.add_argument("--type", choices=("charuco", "chessboard"), help="board type")
+    board.add_argument("--squares", type=int, nargs=2, metavar=("X", "Y"), help="charuco: squares along x and y")
+    board.add_argument("--square-length", type=float, help="square side, metres")
+    board.add_argument("--marker-length", type=float, help="charuco: marker side, metres")
+    board.add_argument("--dictionary", help="charuco: cv2.aruco dictionary name, e.g. DICT_4X4_50")
+    board.add_argument("--legacy-pattern", action="store_true", help="charuco: boards made by OpenCV < 4.6")
+    board.add_argument("--inner-corners", type=int, nargs=2, metavar=("X", "Y"), help="chessboard: inner corners")
+    parser.add_argument("--intrinsics", type=Path, help="calibration YAML whose intrinsics are kept fixed")
+    parser.add_argument("--origin", choices=("camera", "board"), default="camera",
+                        help="world frame: the first camera (default) or a board pose (z up)")
+    parser.add_argument("--origin-frame", type=int, help="with --origin board: the frame whose board defines world")
+    parser.add_argument("--no-refine-intrinsics", action="store_true",
+                        help="keep each camera's intrinsics from its own calibration in the bundle adjustment")
+    parser.add_argument("--export-anipose", type=Path, metavar="TOML", help="also write anipose calibration.toml")
+    parser.add_argument("--max-frames", type=int, default=200, help="frames sampled per camera (default %(default)s)")
+    parser.add_argument("--workers", type=int, help="detection processes (default: all cores)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the frame sampling (default %(default)s)")
+    parser.set_defaults(handler=_run_calibrate)
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from mvcap.calibrate import board_from_cli, calibrate_boards
+
+    flags = (args.type, args.squares, args.square_length, args.marker_length, args.dictionary, args.inner_corners)
+    board = board_from_cli(args.type, args.squares, args.square_length, args.marker_length, args.dictionary,
+                           args.legacy_pattern, args.inner_corners) if any(f is not None for f in flags) else None
+    report = calibrate_boards(
+        args.boards, args.output, board=board, intrinsics=_load_calib(args.intrinsics), origin=args.origin,
+        origin_frame=args.origin_frame, refine_intrinsics=not args.no_refine_intrinsics,
+        export_anipose=args.export_anipose, max_frames=args.max_frames, workers=args.workers, seed=args.seed,
+    )
+    print(report)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
 # mvcap simulate
 
 
@@ -339,7 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only on stderr")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_process, _add_replay, _add_diff, _add_simulate, _add_simulate_boards, _add_info):
+    for add in (_add_calibrate, _add_process, _add_replay, _add_diff, _add_simulate, _add_simulate_boards, _add_info):
         add(subparsers)
     return parser
 
@@ -356,6 +405,10 @@ def _configure_console_logging(verbose: bool, quiet: bool) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mvcap`` console script; returns the exit code."""
+    # One BLAS thread unless the user says otherwise (set before numpy loads): mvcap's linear algebra is many
+    # small problems, where threads cost more than they give, and results then do not depend on the core count.
+    for variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(variable, "1")
     args = build_parser().parse_args(argv)
     _configure_console_logging(args.verbose, args.quiet)
     handler: Handler = args.handler
