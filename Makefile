@@ -19,7 +19,8 @@ $(VENV)/.test-extras: $(BIN)/mvcap
 
 demo: $(BIN)/mvcap
 	$(BIN)/mvcap info sample_logs/demo.mcap
-	$(BIN)/mvcap process sample_logs/demo.mcap -o runs/demo
+	$(BIN)/mvcap calibrate calib/boards -o runs/calib/rig.yaml
+	$(BIN)/mvcap process sample_logs/demo.mcap --calib runs/calib/rig.yaml -o runs/demo
 	@echo "demo: open runs/demo/run.mcap in Foxglove or Lichtblick with runs/demo/layout.json (README)"
 	@# Re-simulate the bundled sample from its documented command line and check it is bit-identical.
 	$(BIN)/mvcap simulate -o runs/resimulated/demo.mcap --frames 360 --fps 30 --seed 0 --images \

@@ -333,10 +333,14 @@ def detect_corners(board: Board, image: np.ndarray) -> tuple[np.ndarray, np.ndar
         order = np.argsort(ids, kind="stable")
         return ids[order], corners.reshape(-1, 2).astype(np.float64)[order]
     assert board.inner_corners is not None
-    found, corners = cv2.findChessboardCornersSB(
-        gray, board.inner_corners, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
-    )
-    if not found:
+    # The exhaustive search misses some real boards that the plain or normalised search finds (OpenCV's
+    # stereo sample left05.jpg), so try those before giving up.
+    for flags in (cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY, cv2.CALIB_CB_ACCURACY,
+                  cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE):
+        found, corners = cv2.findChessboardCornersSB(gray, board.inner_corners, flags=flags)
+        if found:
+            break
+    else:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
     return np.arange(board.corner_count), corners.reshape(-1, 2).astype(np.float64)
 

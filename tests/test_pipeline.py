@@ -387,3 +387,31 @@ def test_hand_model_stage_measures_the_subject(run: Path):
     # length is far better than that, so 1 mm bounds the error with room for the 5 % outliers.
     np.testing.assert_allclose(measured, HandModel.default().segments, atol=1e-3)
     assert np.min(message["segment_samples"]) >= 50
+
+
+def test_process_uses_a_calibration_made_by_mvcap_calibrate(tmp_path: Path):
+    from mvcap.calibrate import calibrate_boards
+
+    true_rig = load_rig(REPO / "calib" / "sample_rig_truth.yaml")  # the rig calib/boards was rendered from
+    session = tmp_path / "sample_rig.mcap"
+    simulate_session(session, SimulationConfig(n_frames=30, seed=4), rig=true_rig)
+    calibrate_boards(REPO / "calib" / "boards", tmp_path / "rig.yaml", workers=2)
+    for name, calib in (("ours", ["--calib", str(tmp_path / "rig.yaml")]), ("truth", [])):
+        result = cli("process", str(session), *calib, "-o", str(tmp_path / name), "--pipeline", str(LS))
+        assert result.returncode == 0, result.stderr
+
+    def triangulation_error_mm(path: Path, to_world) -> float:
+        reader = McapReader(path)
+        truth = {m["frame"]: np.array(m["points"]) for _, _, m in reader.iter_messages(["/truth/keypoints3d"])}
+        errors = []
+        for _, _, m in reader.iter_messages(["/triangulate/points3d"]):
+            points = np.array([[np.nan] * 3 if p[0] is None else p for p in m["points"]], float)
+            errors.append(np.linalg.norm(points - to_world(truth[m["frame"]]), axis=-1))
+        return float(np.nanmedian(np.concatenate(errors))) * 1e3
+
+    # mvcap calibrate's world is cam0's frame: map the simulator's ground truth into it with the true cam0 pose.
+    ours = triangulation_error_mm(tmp_path / "ours" / "run.mcap", true_rig["cam0"].world_to_camera)
+    reference = triangulation_error_mm(tmp_path / "truth" / "run.mcap", lambda points: points)
+    # Centres within 1 mm and rotations within 0.05 deg (0.7 mm at 0.8 m) of the truth move a triangulated point
+    # by well under a millimetre, on top of a median error of ~1 mm (1 px noise) with the true rig.
+    assert reference < 2.0 and ours < reference + 0.5

@@ -1,0 +1,616 @@
+"""mvcap's multi-camera calibration side by side with aniposelib's ``CameraGroup.calibrate_rows`` (issue 4).
+
+Both tools get the same synthetic ChArUco detections, made here from a fixed seed: board poses spread over
+the volume the cameras share (:func:`mvcap.board_render.sample_board_poses`), the true corners projected
+with lens distortion (:meth:`mvcap.camera.Camera.project`), views more oblique than 70 deg and corners
+outside the image dropped (:func:`mvcap.board_render.visible_corners`), views with fewer than 6 corners
+dropped, Gaussian noise on every corner and, in one variant, a share of gross outliers. Data sets: the
+sample rig ``calib/sample_rig_truth.yaml`` (4 cameras) and ``mvcap.simulate.make_rig(8, seed=1)``, each
+with 0.3 px noise, 0.05 px noise, and 0.3 px noise plus 2 % outliers (10-40 px off).
+
+Methods, each started from the same intrinsics, (a) the true ones or (b) a per-camera
+``cv2.calibrateCamera`` on the same detections (k3 fixed at zero, OpenCV's other defaults):
+
+- ``mvcap`` = :func:`mvcap.bundle.calibrate_extrinsics` with the intrinsics fixed, ``mvcap +intr`` with
+  ``refine_intrinsics=True``;
+- ``anipose`` = ``calibrate_rows(..., init_intrinsics=False, only_extrinsics=True)`` (intrinsics fixed),
+  ``anipose +intr`` = its default, which refines one focal length and k1 per camera and sets the other
+  distortion coefficients to zero (its camera model);
+- and each tool on its own from the detections alone: ``mvcap own`` = mvcap's intrinsic calibration
+  (:func:`mvcap.calibrate.calibrate_intrinsics`, the stage :func:`mvcap.calibrate.calibrate_boards` runs on
+  its detections) then ``calibrate_extrinsics(refine_intrinsics=True)``; ``anipose own`` =
+  ``calibrate_rows(init_intrinsics=True)`` (``cv2.initCameraMatrix2D``, zero distortion) with its defaults.
+
+Figures per camera, after expressing both rigs in the first camera's frame (both tools put the world
+there or can be aligned by it): camera-centre error (mm) and rotation error (deg) of the other cameras,
+focal-length error (%, mean of fx and fy), and the reprojection RMS (px) on held-out board poses neither
+tool saw (each held-out board's pose fitted to all its views with the calibrated cameras fixed; the true
+rig's RMS on them is the noise floor). Times are the median wall time of ``--repeats`` calls, after one
+untimed warm-up call per tool (aniposelib's first call compiles numba and jax code).
+
+Run with the peers' environment (``benchmarks/peers.md``)::
+
+    /work/peers-venv/bin/python benchmarks/calibration_vs_aniposelib.py [--poses 40] [--repeats 3]
+
+It prints the tables and refreshes the ``calibration`` section of benchmarks/results.md (``--no-write``
+to only print). Everything random is seeded (``--seed``); aniposelib draws from NumPy's global generator,
+which is seeded before each of its calls, so a re-run gives the same errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import io
+import re
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
+from scipy.spatial.transform import Rotation
+
+from mvcap.board import SAMPLE_BOARD, Board
+from mvcap.board_render import sample_board_poses, true_corner_pixels, visible_corners
+from mvcap.bundle import BoardObservation, calibrate_extrinsics
+from mvcap.calibrate import ViewDetection, calibrate_intrinsics, view_problem
+from mvcap.camera import Camera, Rig, load_rig
+from mvcap.errors import MvcapError
+from mvcap.simulate import make_rig
+
+from _report import machine, table, update_section
+
+REPO = Path(__file__).resolve().parents[1]
+PEERS_DOC = "benchmarks/peers.md"
+
+# A view needs this many corners to count as a detection (mvcap.calibrate.view_problem's minimum).
+MIN_VIEW_CORNERS = 6
+# Gross outliers land this far (pixels, uniform) from the true corner, in a random direction: a
+# misread corner id or a corner snapped to a marker edge is off by a fraction of a square to a square.
+OUTLIER_OFFSET_PX = (10.0, 40.0)
+# Held-out board poses per data set, for the reprojection figure.
+HOLDOUT_POSES = 20
+# Frame numbers of held-out poses start here, away from the calibration frames.
+HOLDOUT_FIRST_FRAME = 100_000
+
+
+def _aniposelib_or_exit():  # -> module
+    """Import aniposelib's CameraGroup, Camera and CharucoBoard, or exit with a one-line instruction."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from aniposelib.boards import CharucoBoard
+            from aniposelib.cameras import Camera as AniposeCamera
+            from aniposelib.cameras import CameraGroup
+    except ImportError as exc:
+        print(
+            f"calibration_vs_aniposelib: aniposelib is not importable ({exc}); run this script with the peers' "
+            f"environment, set up as {PEERS_DOC} describes (/work/peers-venv/bin/python {Path(__file__).name})",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
+    return CameraGroup, AniposeCamera, CharucoBoard
+
+
+# --------------------------------------------------------------------------------------------------
+# Synthetic detections
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """One camera's detection of the board in one frame.
+
+    Attributes
+    ----------
+    camera : str
+    frame : int
+    ids : array of int, shape (M,)
+        Corner ids (rows of :meth:`mvcap.board.Board.object_points`), ascending.
+    pixels : array, shape (M, 2)
+        Detected corners, pixels of the distorted image.
+    outlier : array of bool, shape (M,)
+        Which corners were made gross outliers.
+    """
+
+    camera: str
+    frame: int
+    ids: np.ndarray
+    pixels: np.ndarray
+    outlier: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Calibration and held-out detections of one rig under one noise model."""
+
+    rig_label: str
+    data_label: str
+    rig: Rig
+    noise_px: float
+    calibration: list[View]
+    holdout: list[View]
+
+
+def synthetic_views(
+    rig: Rig,
+    board: Board,
+    poses: np.ndarray,
+    noise_px: float,
+    outlier_fraction: float,
+    rng: np.random.Generator,
+    first_frame: int = 0,
+) -> list[View]:
+    """Noisy, partial board detections of every camera for every pose.
+
+    Parameters
+    ----------
+    rig : Rig
+        The true cameras.
+    board : Board
+    poses : array, shape (P, 4, 4)
+        Board->world transforms, metres.
+    noise_px : float
+        Standard deviation of the Gaussian corner noise per image axis, pixels.
+    outlier_fraction : float
+        Share of corners moved by :data:`OUTLIER_OFFSET_PX` instead.
+    rng : numpy.random.Generator
+    first_frame : int
+        Frame number of the first pose.
+
+    Returns
+    -------
+    views : list of View
+        Pose-major, cameras in rig order; views with fewer than :data:`MIN_VIEW_CORNERS` visible corners
+        are left out (a detector would not report them).
+    """
+    views = []
+    for index, pose in enumerate(poses):
+        for camera in rig.cameras:
+            visible = visible_corners(camera, board, pose)
+            count = int(visible.sum())
+            if count < MIN_VIEW_CORNERS:
+                continue
+            pixels = true_corner_pixels(camera, board, pose)[visible] + rng.normal(0.0, noise_px, (count, 2))
+            outlier = rng.random(count) < outlier_fraction
+            angle = rng.uniform(0.0, 2 * np.pi, count)
+            offset = rng.uniform(*OUTLIER_OFFSET_PX, count)[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+            pixels = np.where(outlier[:, None], pixels + offset, pixels)
+            views.append(View(camera.name, first_frame + index, np.flatnonzero(visible), pixels, outlier))
+    return views
+
+
+def make_dataset(
+    rig_label: str, rig: Rig, board: Board, n_poses: int, noise_px: float, outlier_fraction: float, seed: int
+) -> Dataset:
+    """Calibration views of ``n_poses`` poses and outlier-free held-out views of :data:`HOLDOUT_POSES` others."""
+    rng = np.random.default_rng(seed)
+    with _quiet_logs():
+        poses = sample_board_poses(rig, board, n_poses, rng)
+        holdout_poses = sample_board_poses(rig, board, HOLDOUT_POSES, rng)
+    data_label = f"{noise_px:g} px noise" + (f", {100 * outlier_fraction:g} % outliers" if outlier_fraction else "")
+    return Dataset(
+        rig_label=rig_label,
+        data_label=data_label,
+        rig=rig,
+        noise_px=noise_px,
+        calibration=synthetic_views(rig, board, poses, noise_px, outlier_fraction, rng),
+        holdout=synthetic_views(rig, board, holdout_poses, noise_px, 0.0, rng, first_frame=HOLDOUT_FIRST_FRAME),
+    )
+
+
+@contextlib.contextmanager
+def _quiet_logs():  # -> Iterator[None]
+    """Silence mvcap's log warnings (e.g. the pose sampler's camera pairs that cannot share a view)."""
+    import logging
+
+    logger = logging.getLogger("mvcap")
+    previous = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(previous)
+
+
+def opencv_intrinsics(board: Board, views: Sequence[View], camera: Camera) -> Camera:
+    """Per-camera ``cv2.calibrateCamera`` on the camera's views (k3 fixed at zero): the shared start (b).
+
+    Views that :func:`mvcap.calibrate.view_problem` finds unusable (corners on one line, board tiny in the
+    image) are left out: their homography, which OpenCV's closed-form start needs, does not exist.
+
+    Returns
+    -------
+    Camera
+        ``K``, four distortion coefficients ``k1 k2 p1 p2``, ``R = I``, ``t = 0``.
+    """
+    objects = board.object_points()
+    mine = [
+        view for view in views
+        if view.camera == camera.name and view_problem(board, view.ids, view.pixels, camera.image_size) is None
+    ]
+    rms, K, dist, _, _ = cv2.calibrateCamera(
+        [objects[view.ids] for view in mine], [view.pixels for view in mine], camera.image_size, None, None,
+        flags=cv2.CALIB_FIX_K3,
+    )
+    return Camera(camera.name, camera.image_size, K, dist.ravel()[:4], rms_px=float(rms))
+
+
+# --------------------------------------------------------------------------------------------------
+# The methods: each returns the calibrated rig (cameras in the truth's order)
+
+
+def mvcap_extrinsics(board: Board, views: Sequence[View], intrinsics: Rig, refine: bool) -> Rig:
+    """:func:`mvcap.bundle.calibrate_extrinsics`, world at the first camera."""
+    observations = [BoardObservation(view.camera, view.frame, view.ids, view.pixels) for view in views]
+    cameras = {camera.name: camera for camera in intrinsics.cameras}
+    with _quiet_logs():
+        return calibrate_extrinsics(board, observations, cameras, refine_intrinsics=refine, origin="first").rig
+
+
+def mvcap_own(board: Board, views: Sequence[View], truth: Rig, seed: int) -> Rig:
+    """mvcap from the detections alone: view checks, intrinsics per camera, then extrinsics with intrinsics refined.
+
+    These are the stages :func:`mvcap.calibrate.calibrate_boards` runs after detecting the corners in images
+    (without its held-out frames for the metric check).
+    """
+    usable: list[View] = []
+    cameras = []
+    with _quiet_logs():
+        for camera in truth.cameras:
+            mine = [
+                v for v in views
+                if v.camera == camera.name and view_problem(board, v.ids, v.pixels, camera.image_size) is None
+            ]
+            detections = [
+                ViewDetection(camera.name, v.frame, f"synthetic#{v.frame}", camera.image_size, v.ids, v.pixels, "plain")
+                for v in mine
+            ]
+            fit = calibrate_intrinsics(board, detections, camera.image_size, camera.name, seed)
+            cameras.append(fit.camera)
+            usable += [v for v in mine if v.frame not in fit.rejected]  # views it found misfitting stay out
+    return mvcap_extrinsics(board, usable, Rig(cameras), refine=True)
+
+
+class Aniposelib:
+    """aniposelib 0.8's ``CameraGroup.calibrate_rows`` on the same detections.
+
+    Its ChArUco board numbers the corners as mvcap does (row by row along x) with the first corner at the
+    board origin, one square from where mvcap and ``cv2.aruco.CharucoBoard`` put it; its board-pose PnP uses
+    OpenCV's corners, its bundle adjustment its own, and the rigid shift between the two is absorbed by the
+    board poses it estimates, so the geometry is the same. It works in the board's units: metres here.
+    """
+
+    def __init__(self, board: Board) -> None:
+        self.CameraGroup, self.Camera, charuco_board = _aniposelib_or_exit()
+        match = re.fullmatch(r"DICT_(\d)X\d_(\d+)", str(board.dictionary))
+        if board.type != "charuco" or match is None:
+            raise SystemExit(f"calibration_vs_aniposelib: aniposelib needs a DICT_NxN_M ChArUco board, got {board}")
+        squares_x, squares_y = board.grid_squares
+        self.board = charuco_board(
+            squares_x, squares_y, board.square_length, board.marker_length,
+            marker_bits=int(match.group(1)), dict_size=int(match.group(2)),
+        )
+        theirs = self.board.get_object_points().reshape(-1, 3)
+        if not np.allclose(theirs + [board.square_length, board.square_length, 0.0], board.object_points()):
+            raise SystemExit("calibration_vs_aniposelib: aniposelib's board corners differ from mvcap's")
+
+    def calibrate(
+        self, views: Sequence[View], intrinsics: Rig, *, only_extrinsics: bool, init_intrinsics: bool, seed: int
+    ) -> Rig:
+        """Run ``calibrate_rows`` with the cameras' sizes and (unless ``init_intrinsics``) their K and dist."""
+        cameras = [
+            self.Camera(name=c.name, size=c.image_size, matrix=c.K.copy(), dist=np.resize(c.dist8[:5], 5),
+                        rvec=np.zeros(3), tvec=np.zeros(3))
+            for c in intrinsics.cameras
+        ]
+        group = self.CameraGroup(cameras)
+        all_rows = []
+        for camera in intrinsics.cameras:
+            rows = [
+                {"framenum": v.frame, "corners": v.pixels.reshape(-1, 1, 2).copy(), "ids": v.ids.reshape(-1, 1)}
+                for v in views
+                if v.camera == camera.name
+            ]
+            all_rows.append(self.board.fill_points_rows(rows))
+        # aniposelib samples points and initial board poses from NumPy's global generator.
+        np.random.seed(seed)  # noqa: NPY002
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numba's object-mode deprecation notes
+            group.calibrate_rows(
+                all_rows, self.board, init_intrinsics=init_intrinsics, init_extrinsics=True, verbose=False,
+                only_extrinsics=only_extrinsics,
+            )
+        return Rig([
+            Camera(c.name, tuple(c.image_size), theirs.get_camera_matrix(), theirs.get_distortions()[:5],
+                   R=cv2.Rodrigues(theirs.get_rotation())[0], t=theirs.get_translation())
+            for c, theirs in zip(intrinsics.cameras, group.cameras, strict=True)
+        ])
+
+
+# --------------------------------------------------------------------------------------------------
+# Figures
+
+
+def _relative_to_first(rig: Rig) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (C, 3, 3) first-camera->camera and camera centres (C, 3) in the first camera's frame."""
+    first = rig.cameras[0]
+    rotations = np.stack([camera.R for camera in rig.cameras]) @ first.R.T
+    centres = rig.centers @ first.R.T + first.t
+    return rotations, centres
+
+
+def pose_errors(estimate: Rig, truth: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-camera errors of ``estimate`` against ``truth``, both expressed in their first camera's frame.
+
+    Returns
+    -------
+    centre_mm, rotation_deg, focal_percent : arrays, shape (C,)
+        Camera-centre distance (mm), rotation angle (deg), and signed error of the mean focal length
+        ``(fx + fy) / 2`` (percent); the first camera's pose errors are zero by construction.
+    """
+    rotations, centres = _relative_to_first(estimate)
+    true_rotations, true_centres = _relative_to_first(truth)
+    centre_mm = 1000 * np.linalg.norm(centres - true_centres, axis=1)
+    cosine = (np.einsum("cij,cij->c", rotations, true_rotations) - 1) / 2
+    rotation_deg = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    focal = np.array([(c.K[0, 0] + c.K[1, 1]) / 2 for c in estimate.cameras])
+    true_focal = np.array([(c.K[0, 0] + c.K[1, 1]) / 2 for c in truth.cameras])
+    return centre_mm, rotation_deg, 100 * (focal / true_focal - 1)
+
+
+def holdout_rms(board: Board, rig: Rig, views: Sequence[View]) -> np.ndarray:
+    """Reprojection RMS per camera on held-out boards, with each board's pose fitted to all of its views.
+
+    Only boards seen by two or more cameras count (they test the cameras' relative poses). Each board
+    starts from a PnP fit in the camera that sees most of its corners; then all board poses are refined
+    together by least squares (cameras fixed, block-diagonal Jacobian).
+
+    Returns
+    -------
+    rms_px : array, shape (C,)
+        ``sqrt(mean |error|^2)`` over the camera's corners (NaN for a camera without such a view).
+    """
+    by_frame: dict[int, list[View]] = {}
+    for view in views:
+        by_frame.setdefault(view.frame, []).append(view)
+    frames = sorted(frame for frame, seen in by_frame.items() if len(seen) >= 2)
+    index = {name: i for i, name in enumerate(rig.names)}
+    objects = board.object_points()
+    used = [view for frame in frames for view in by_frame[frame]]
+    point_frame = np.concatenate([np.full(v.ids.size, frames.index(v.frame)) for v in used])
+    point_camera = np.concatenate([np.full(v.ids.size, index[v.camera]) for v in used])
+    point_object = objects[np.concatenate([v.ids for v in used])]
+    pixels = np.concatenate([v.pixels for v in used])
+
+    start = np.zeros((len(frames), 6))
+    for i, frame in enumerate(frames):
+        best = max(by_frame[frame], key=lambda v: v.ids.size)
+        camera = rig[best.camera]
+        _, rvec, tvec = cv2.solvePnP(objects[best.ids], best.pixels, camera.K, camera.dist)
+        board_in_camera = Rotation.from_rotvec(rvec.ravel())
+        start[i, :3] = (Rotation.from_matrix(camera.R.T) * board_in_camera).as_rotvec()
+        start[i, 3:] = camera.R.T @ (tvec.ravel() - camera.t)
+
+    def errors(x: np.ndarray) -> np.ndarray:
+        parameters = x.reshape(-1, 6)
+        rotations = Rotation.from_rotvec(parameters[:, :3]).as_matrix()
+        world = np.einsum("pij,pj->pi", rotations[point_frame], point_object) + parameters[point_frame, 3:]
+        projected = np.empty_like(pixels)
+        for camera_index, camera in enumerate(rig.cameras):
+            mine = point_camera == camera_index
+            projected[mine] = camera.project(world[mine])
+        return projected - pixels
+
+    rows = np.arange(2 * len(pixels))
+    columns = 6 * np.repeat(point_frame, 2)[:, None] + np.arange(6)
+    sparsity = csr_matrix((np.ones(columns.size), (np.repeat(rows, 6), columns.ravel())),
+                          shape=(rows.size, 6 * len(frames)))
+    solution = least_squares(lambda x: errors(x).ravel(), start.ravel(), jac_sparsity=sparsity, method="trf",
+                             x_scale="jac", xtol=1e-10, ftol=1e-10)
+    squared = np.sum(errors(solution.x) ** 2, axis=1)
+    total = np.bincount(point_camera, squared, minlength=len(rig))
+    count = np.bincount(point_camera, minlength=len(rig))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(total / count)
+
+
+@dataclass
+class Outcome:
+    """One method on one data set: per-camera figures (C,) and times, or the error it raised."""
+
+    method: str
+    intrinsics: str
+    centre_mm: np.ndarray | None = None
+    rotation_deg: np.ndarray | None = None
+    focal_percent: np.ndarray | None = None
+    holdout_rms_px: np.ndarray | None = None
+    seconds: float = float("nan")
+    failure: str | None = None
+
+
+def timed(function: Callable[[], Rig], repeats: int) -> tuple[Rig, float, bool]:
+    """Call ``function`` ``repeats`` times: its first result, the median wall time (s), whether all results agree."""
+    results, times = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        results.append(function())
+        times.append(time.perf_counter() - start)
+    same = all(result == results[0] for result in results[1:])
+    return results[0], float(np.median(times)), same
+
+
+def evaluate(
+    method: str, intrinsics_label: str, function: Callable[[], Rig], dataset: Dataset, board: Board, repeats: int
+) -> Outcome:
+    """Run one method, time it and measure it; an exception becomes a failure line, not a crash."""
+    outcome = Outcome(method, intrinsics_label)
+    try:
+        rig, outcome.seconds, same = timed(function, repeats)
+    except Exception as exc:  # a failing peer (or mvcap) is a result to report
+        outcome.failure = f"{type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
+        return outcome
+    if not same:
+        print(f"  note: {method} gave different results on repeated calls", file=sys.stderr)
+    outcome.centre_mm, outcome.rotation_deg, outcome.focal_percent = pose_errors(rig, dataset.rig)
+    outcome.holdout_rms_px = holdout_rms(board, rig, dataset.holdout)
+    return outcome
+
+
+# --------------------------------------------------------------------------------------------------
+# Report
+
+
+def _summary_row(dataset: Dataset, outcome: Outcome) -> list[str]:
+    label = [dataset.rig_label, dataset.data_label, outcome.intrinsics, outcome.method]
+    if outcome.failure is not None:
+        return [*label, f"failed: {outcome.failure}", "", "", "", f"{outcome.seconds:.2f}"]
+    assert outcome.centre_mm is not None and outcome.rotation_deg is not None
+    assert outcome.focal_percent is not None and outcome.holdout_rms_px is not None
+    others = slice(1, None)  # the first camera is the reference: its pose errors are zero by construction
+    return [
+        *label,
+        f"{outcome.centre_mm[others].mean():.2f} / {outcome.centre_mm[others].max():.2f}",
+        f"{outcome.rotation_deg[others].mean():.3f} / {outcome.rotation_deg[others].max():.3f}",
+        f"{np.abs(outcome.focal_percent).mean():.3f}",
+        f"{np.sqrt(np.nanmean(outcome.holdout_rms_px ** 2)):.3f}",
+        f"{outcome.seconds:.2f}",
+    ]
+
+
+def per_camera_table(dataset: Dataset, outcomes: Sequence[Outcome]) -> str:
+    header = ["intrinsics", "method", *(f"{name}" for name in dataset.rig.names[1:])]
+    rows = []
+    for outcome in outcomes:
+        if outcome.failure is not None or outcome.centre_mm is None or outcome.rotation_deg is None:
+            continue
+        rows.append([outcome.intrinsics, outcome.method] + [
+            f"{c:.2f} mm, {r:.3f}°" for c, r in zip(outcome.centre_mm[1:], outcome.rotation_deg[1:], strict=True)
+        ])
+    return table(header, rows)
+
+
+SUMMARY_HEADER = [
+    "rig", "data", "start intrinsics", "method", "centre err mm (mean / max)", "rotation err deg (mean / max)",
+    "focal err % (mean abs)", "held-out reproj RMS px", "time s",
+]
+
+
+def methods(
+    dataset: Dataset, board: Board, peer: Aniposelib, opencv_start: Rig, seed: int
+) -> list[tuple[str, str, Callable[[], Rig]]]:
+    """``(start intrinsics, method, call)`` of every method compared on ``dataset``.
+
+    With the true intrinsics both tools solve the same problem with and without refining them; from
+    ``opencv_start`` (imperfect intrinsics) only refining makes sense; then each tool on its own.
+    """
+    views, truth = dataset.calibration, dataset.rig
+    starts = {"true": truth, "cv2.calibrateCamera": opencv_start}
+    calls: list[tuple[str, str, Callable[[], Rig]]] = [
+        ("true", "mvcap", functools.partial(mvcap_extrinsics, board, views, truth, refine=False)),
+        ("true", "anipose", functools.partial(
+            peer.calibrate, views, truth, only_extrinsics=True, init_intrinsics=False, seed=seed)),
+    ]
+    for label, intrinsics in starts.items():
+        calls += [
+            (label, "mvcap +intr", functools.partial(mvcap_extrinsics, board, views, intrinsics, refine=True)),
+            (label, "anipose +intr", functools.partial(
+                peer.calibrate, views, intrinsics, only_extrinsics=False, init_intrinsics=False, seed=seed)),
+        ]
+    calls += [
+        ("own", "mvcap own", functools.partial(mvcap_own, board, views, truth, seed)),
+        ("own", "anipose own", functools.partial(
+            peer.calibrate, views, truth, only_extrinsics=False, init_intrinsics=True, seed=seed)),
+    ]
+    return calls
+
+
+def run(args: argparse.Namespace) -> str:
+    board = SAMPLE_BOARD
+    peer = Aniposelib(board)
+    rigs = [
+        (f"sample, {len(load_rig(REPO / 'calib' / 'sample_rig_truth.yaml'))} cams",
+         load_rig(REPO / "calib" / "sample_rig_truth.yaml")),
+        ("make_rig(8, seed=1)", make_rig(8, seed=1)),
+    ]
+    variants = [(0.3, 0.0), (0.05, 0.0), (0.3, 0.02)]
+    datasets = [
+        make_dataset(label, rig, board, args.poses, noise, outliers, args.seed + 10 * r + v)
+        for r, (label, rig) in enumerate(rigs)
+        for v, (noise, outliers) in enumerate(variants)
+    ]
+
+    # Warm-up (untimed): aniposelib's numba and jax code compiles on its first call in a process.
+    first = datasets[0]
+    start = time.perf_counter()
+    peer.calibrate(first.calibration, first.rig, only_extrinsics=True, init_intrinsics=False, seed=args.seed)
+    anipose_first_s = time.perf_counter() - start
+    mvcap_extrinsics(board, first.calibration, first.rig, refine=False)
+
+    summary_rows, floors, details = [], [], []
+    for dataset in datasets:
+        print(f"{dataset.rig_label}, {dataset.data_label}: {len(dataset.calibration)} views of {args.poses} poses",
+              file=sys.stderr)
+        outcomes = [
+            evaluate(method, label, function, dataset, board, args.repeats)
+            for label, method, function in methods(dataset, board, peer, args.seed)
+        ]
+        floor = holdout_rms(board, dataset.rig, dataset.holdout)
+        floors.append(f"{dataset.rig_label}, {dataset.data_label}: {np.sqrt(np.nanmean(floor ** 2)):.3f} px")
+        summary_rows += [_summary_row(dataset, outcome) for outcome in outcomes]
+        details.append(f"**{dataset.rig_label}, {dataset.data_label}** (centre and rotation error per camera, "
+                       f"relative to {dataset.rig.names[0]}):\n\n" + per_camera_table(dataset, outcomes))
+        for row in summary_rows[-len(outcomes):]:
+            print("  " + " | ".join(row[2:]), file=sys.stderr)
+
+    return _markdown(args, summary_rows, floors, details, anipose_first_s)
+
+
+def _markdown(
+    args: argparse.Namespace, rows: list[list[str]], floors: list[str], details: list[str], anipose_first_s: float
+) -> str:
+    return (
+        "## Calibration vs aniposelib (`benchmarks/calibration_vs_aniposelib.py`)\n\n"
+        f"Synthetic ChArUco detections ({SAMPLE_BOARD.squares[0]}x{SAMPLE_BOARD.squares[1]} squares of "
+        f"{100 * SAMPLE_BOARD.square_length:g} cm), {args.poses} board poses per data set, partial views "
+        "(corners outside the image and views over 70 deg dropped), seed "
+        f"{args.seed}; aniposelib 0.8.0 with its defaults. Errors relative to the first camera; "
+        f"focal error over all cameras; reprojection on {HOLDOUT_POSES} held-out poses. Times: median of "
+        f"{args.repeats} calls after a warm-up; aniposelib's first call in a process took "
+        f"{anipose_first_s:.1f} s (numba/jax compilation). Machine: {machine()}.\n\n"
+        "Start intrinsics: `true`; `cv2.calibrateCamera` per camera on the same detections (k3 = 0), given to "
+        "both; `own` = each tool from the detections alone. `+intr` = intrinsics refined in the bundle "
+        "adjustment (aniposelib's model: one focal length and k1).\n\n"
+        + table(SUMMARY_HEADER, rows)
+        + "\n\nNoise floor (held-out RMS with the true rig): " + "; ".join(floors) + ".\n\n"
+        + "<details><summary>Per camera</summary>\n\n" + "\n\n".join(details) + "\n\n</details>\n"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--poses", type=int, default=40, help="board poses per data set (default 40)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per method (default 3)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic data (default 0)")
+    parser.add_argument("--no-write", action="store_true", help="print only, do not update results.md")
+    args = parser.parse_args(argv)
+    if args.poses < 4 or args.repeats < 1 or args.seed < 0:
+        parser.error("--poses must be at least 4, --repeats at least 1, --seed non-negative")
+    try:
+        text = run(args)
+    except MvcapError as exc:
+        print(f"calibration_vs_aniposelib: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(text)
+    if not args.no_write:
+        update_section("calibration", text)
+
+
+if __name__ == "__main__":
+    main()
