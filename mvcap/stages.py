@@ -315,6 +315,45 @@ class DltTriangulateStage(Stage):
         }}
 
 
+class RobustTriangulateStage(Stage):
+    """Outlier-proof triangulation: best-supported camera pair per point, refit on the consistent views.
+
+    See :func:`mvcap.triangulation.triangulate_robust`; detection scores weight the refit.
+    """
+
+    slot, method = "triangulate", "robust"
+    defaults: ClassVar[dict[str, Any]] = {
+        "threshold_px": None, "noise_px": 1.0, "min_views": 2, "max_pairs": 28, "refine": True,
+    }
+    reads = (DETECTIONS.topic,)
+    writes = (POINTS3D,)
+    _keypoints = 0
+    _untriangulated = 0
+
+    def summary(self) -> dict[str, Any]:
+        return {"keypoints": self._keypoints, "untriangulated (fewer than min_views views)": self._untriangulated}
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        from mvcap.triangulation import triangulate_robust
+
+        detections = inputs[DETECTIONS.topic]
+        pixels = np.swapaxes(detections["points"], 1, 2)  # (B, 21, C, 2)
+        scores = np.swapaxes(detections["scores"], 1, 2)
+        result = triangulate_robust(
+            self.context.rig, pixels, scores, threshold_px=self.params["threshold_px"],
+            noise_px=self.params["noise_px"], min_views=self.params["min_views"],
+            max_pairs=self.params["max_pairs"], refine=self.params["refine"], seed=self.context.seed,
+        )
+        self._keypoints += result.points.shape[0] * result.points.shape[1]
+        self._untriangulated += int(np.count_nonzero(~np.isfinite(result.points[..., 0])))
+        return {POINTS3D.topic: _frame_header(detections) | {
+            "points": result.points,
+            "n_views": result.n_views,
+            "reprojection_error_px": result.reprojection_error_px,
+            "inlier_views": result.inliers,
+        }}
+
+
 # --------------------------------------------------------------------------------------------------
 # hand_model
 
@@ -445,6 +484,26 @@ class LsPoseStage(OperatorStage):
         return rotation, translation, weights
 
 
+class LmsPoseStage(LsPoseStage):
+    """G(theta), the paper's Least Median of Squares: the pose of the best minimal subset, outliers out, LS refit.
+
+    The model points are FK(theta): the palm keypoints and the finger keypoints the current joint angles
+    predict, so finger points that no longer fit an out-of-date model become outliers rather than tilting the
+    palm (Wu & Huang 1999, Sec. 3.2). See :func:`mvcap.pose.lms_palm_pose`.
+    """
+
+    method = "lms"
+    defaults: ClassVar[dict[str, Any]] = {"n_subsets": None, "outlier_fraction": 0.5, "confidence": 0.99,
+                                          "cutoff": 2.5}
+
+    def fit(self, model: HandModel, angles: np.ndarray, observed: np.ndarray, weights: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from mvcap.pose import lms_palm_pose
+
+        result = lms_palm_pose(model, angles, observed, weights, seed=self.context.seed, **self.params)
+        return result.rotation, result.translation, weights * result.inliers
+
+
 class LmIkStage(OperatorStage):
     """L(R, T), gradient baseline: bounded Levenberg-Marquardt-style least squares from theta(t-1)."""
 
@@ -560,15 +619,21 @@ class AlternatingSolveStage(Stage):
                 return None
         else:
             rotation, translation, angles = self._previous
+        base_weights = weights
         error = float(hand_error(model, rotation, translation, angles, observed, weights))
         errors = [error]
         converged = False
         for _ in range(self.params["max_iterations"]):
             start = error
-            # G(theta): keep the new pose only if it does not increase e (it cannot, up to rounding).
-            new_rotation, new_translation, used = self.pose.fit(model, angles, observed, weights)
+            # G(theta): keep the new pose only if it does not increase e (it cannot, up to rounding). A robust G
+            # (LMS) also decides which keypoints are inliers; e of this iteration is over those.
+            new_rotation, new_translation, used = self.pose.fit(model, angles, observed, base_weights)
             if np.all(np.isfinite(new_rotation)):
-                candidate = float(hand_error(model, new_rotation, new_translation, angles, observed, used))
+                if not np.array_equal(used, weights):
+                    weights = used
+                    error = float(hand_error(model, rotation, translation, angles, observed, weights))
+                    start = error
+                candidate = float(hand_error(model, new_rotation, new_translation, angles, observed, weights))
                 if candidate <= error:
                     rotation, translation, error = new_rotation, new_translation, candidate
             errors.append(error)
@@ -661,8 +726,9 @@ def reprojection_rms(rig: Rig, keypoints: np.ndarray, detections: np.ndarray) ->
 STAGE_CLASSES: dict[tuple[str, str], type[Stage]] = {
     (cls.slot, cls.method): cls
     for cls in (
-        SyncStage, RecordedKeypointsStage, UndistortStage, DltTriangulateStage, MedianHandModelStage,
-        DefaultHandModelStage, LsPoseStage, LmIkStage, AlternatingSolveStage, CsvExportStage,
+        SyncStage, RecordedKeypointsStage, UndistortStage, DltTriangulateStage, RobustTriangulateStage,
+        MedianHandModelStage,
+        DefaultHandModelStage, LsPoseStage, LmsPoseStage, LmIkStage, AlternatingSolveStage, CsvExportStage,
     )
 }
 SLOTS: tuple[str, ...] = ("sync", "keypoints2d", "undistort", "triangulate", "hand_model", "pose", "ik", "solve",
