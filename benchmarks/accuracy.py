@@ -58,8 +58,9 @@ def main(argv: list[str] | None = None) -> None:
         f"see docs/simulator.md). Machine: {machine()}.\n\n"
         + table(["pipeline", "figure", "median", "p95", "mean", "frames solved"], rows)
         + "\n\nThe LS baseline takes every detection at face value: the gross outliers reach the triangulated points "
-        "and, through the least-squares pose and IK, the whole hand (the paper's point about LS). Until the robust "
-        "methods land, the default pipeline runs the same methods, so its figures equal the baseline's.\n"
+        "and, through the least-squares pose and IK, the whole hand (the paper's point about LS). The default pipeline "
+        "triangulates robustly (the outliers are dropped per view) and then fits the palm by least squares and the "
+        "fingers by gradient IK on the cleaned points; the LMS palm pose and the GA IK join it with issue 6.\n"
     )
     print(text)
     update_section("accuracy", text)

@@ -86,6 +86,8 @@ POINTS3D = TopicSpec(
         Field("n_views", (21,), "int", "number of views used"),
         Field("reprojection_error_px", (21, "C"), "float", "reprojection error per camera, px", nullable=True),
         Field("inlier_views", (21, "C"), "bool", "views used for the point"),
+        Field("covariance", (21, 3, 3), "float", "3D covariance from the reprojection model and the 2D noise, m^2 "
+              "(method robust; null for dlt)", nullable=True),
     ),
     per_camera_names=True,
 )
@@ -312,6 +314,7 @@ class DltTriangulateStage(Stage):
             "n_views": np.where(np.isfinite(points[..., 0]), n_views, 0),
             "reprojection_error_px": errors,
             "inlier_views": valid & np.isfinite(points[..., :1]),
+            "covariance": np.full(points.shape + (3,), np.nan),
         }}
 
 
@@ -351,6 +354,7 @@ class RobustTriangulateStage(Stage):
             "n_views": result.n_views,
             "reprojection_error_px": result.reprojection_error_px,
             "inlier_views": result.inliers,
+            "covariance": result.covariance,
         }}
 
 

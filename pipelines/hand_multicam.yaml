@@ -1,7 +1,10 @@
-# The default pipeline. Until the robust methods (RANSAC triangulation, LMS palm pose, GA IK) land in
-# their slots, it runs the same least-squares methods as hand_multicam_ls.yaml.
+# The default pipeline: outlier-proof triangulation, then the least-squares palm pose and gradient IK on the
+# cleaned points. The paper's LMS palm pose is available (--set pose.method=lms) but not yet the default: inside
+# the two-step iteration its inlier choice re-weights e, so a frame whose finger points are mostly out of date
+# can lock onto a wrong palm (demo: p95 palm error 33 deg vs 3 deg). One robust e shared by both steps comes with
+# the GA IK issue, which also replaces the gradient IK here.
 name: hand_multicam
-description: default pipeline (robust triangulation, LMS pose and GA IK replace the baseline methods as they land)
+description: default pipeline (robust triangulation, LS palm pose, gradient IK)
 seed: 0
 stages:
   - stage: sync            # group per-camera messages into multi-view frames by capture time
@@ -12,9 +15,9 @@ stages:
     params: {min_score: 0.0}
   - stage: undistort
     method: newton
-  - stage: triangulate
-    method: dlt
-    params: {min_views: 2}
+  - stage: triangulate    # best-supported camera pair per point, refit on the consistent views
+    method: robust
+    params: {threshold_px: null, noise_px: 1.0, min_views: 2, max_pairs: 28, refine: true}
   - stage: hand_model      # subject bone lengths: medians of triangulated segment lengths over the session
     method: median
     params: {side: right, min_samples: 10, couple_dip: true}

@@ -415,3 +415,18 @@ def test_process_uses_a_calibration_made_by_mvcap_calibrate(tmp_path: Path):
     # Centres within 1 mm and rotations within 0.05 deg (0.7 mm at 0.8 m) of the truth move a triangulated point
     # by well under a millimetre, on top of a median error of ~1 mm (1 px noise) with the true rig.
     assert reference < 2.0 and ours < reference + 0.5
+
+
+def test_default_pipeline_is_robust_to_the_sessions_outliers(session: Path, tmp_path: Path):
+    summary = process_session(session, tmp_path / "run", load_pipeline(), show_progress=False)
+    assert summary.frames_solved >= 85
+    rows = [m for _, _, m in McapReader(tmp_path / "run" / "run.mcap").iter_messages(["/metrics"])]
+    mpjpe = np.array([r["mpjpe_mm"] for r in rows if r["mpjpe_mm"] is not None])
+    rotation = np.array([r["palm_rotation_error_deg"] for r in rows if r["palm_rotation_error_deg"] is not None])
+    # Robust triangulation leaves ~1 mm point errors (1 px at ~0.8 m) even with 5 % gross outliers; a fitted
+    # model averages them, and the palm's ~9 cm span turns ~1 mm into ~0.6 deg.
+    assert np.median(mpjpe) < 1.5 and np.percentile(mpjpe, 95) < 5.0
+    assert np.median(rotation) < 1.5
+    points = [m for _, _, m in McapReader(tmp_path / "run" / "run.mcap").iter_messages(["/triangulate/points3d"])]
+    covariance = np.array(points[0]["covariance"][0], float)
+    assert covariance.shape == (3, 3) and np.all(np.linalg.eigvalsh(covariance) > 0)
