@@ -560,9 +560,11 @@ WHY = (
     "`dok_matrix` that is converted again at every Jacobian evaluation (about half of its time in a profile of "
     "one call), and repeats the solve in its reweighting loop. When intrinsics are refined, aniposelib's camera "
     "model (one focal length and k1; the principal point stays put; k2, p1, p2 and k3 are set to zero) cannot "
-    "represent these lenses (k2 up to 0.08): the cameras move by centimetres to absorb the missing distortion "
-    "and its held-out reprojection error stays well above the noise floor, while mvcap refines the full model "
-    "and stays at the floor. Where mvcap pays: refining 8 intrinsics per camera from these few poses multiplies "
+    "represent these lenses (k2 up to 0.08): the cameras move by millimetres to centimetres to absorb the "
+    "missing distortion and its held-out reprojection error stays well above the noise floor, while mvcap "
+    "refines the full model and stays close to the floor. aniposelib comes closest in time at 0.05 px noise, "
+    "where its median error is under its 0.3 px threshold and it skips its reweighting iterations. Where mvcap "
+    "pays: refining 8 intrinsics per camera from these few poses multiplies "
     "its pose error several times over the fixed-intrinsics case (uncertainty in the data, chiefly the principal "
     "points, not a convergence failure: starting from the true intrinsics does not help), and its own intrinsic "
     "stage (`mvcap.calibrate.calibrate_intrinsics`, with its k3 hold-out check) is the slowest part of `mvcap own`."
@@ -578,9 +580,13 @@ PAIRS = [
 ]
 
 
+def _ratio(value: float) -> str:
+    return f"{value:.0f}" if value >= 10 else f"{value:.2g}"
+
+
 def _ratio_range(values: Sequence[float]) -> str:
-    low, high = min(values), max(values)
-    return f"{low:.2g}x" if f"{low:.2g}" == f"{high:.2g}" else f"{low:.2g}-{high:.2g}x"
+    low, high = _ratio(min(values)), _ratio(max(values))
+    return f"{low}x" if low == high else f"{low}-{high}x"
 
 
 def findings(results: Sequence[tuple[Dataset, Sequence[Outcome]]]) -> str:
@@ -607,7 +613,7 @@ def findings(results: Sequence[tuple[Dataset, Sequence[Outcome]]]) -> str:
             f"- **{what}**: aniposelib's mean camera-centre error is {_ratio_range(error_ratios)} mvcap's "
             f"(mvcap lower on {mvcap_lower} of {len(error_ratios)} data sets); aniposelib takes "
             f"{_ratio_range(time_ratios)} mvcap's time."
-            + ("".join(f" {failure[0].upper()}{failure[1:]}." for failure in failures))
+            + "".join(f" {failure}." for failure in failures)
         )
     return "\n".join(lines)
 

@@ -1137,6 +1137,27 @@ class _IntrinsicProblem:
 def _refine(
     board: Board, views: Sequence[ViewDetection], K: np.ndarray, dist: np.ndarray, k3_free: bool
 ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`_refine_views` on the views whose pose can be fitted under the starting intrinsics.
+
+    A view without a pose (a near edge-on or nearly collinear one) is left out with a per-view RMS of
+    infinity, so the caller rejects it, instead of failing the camera's whole calibration.
+    """
+    objects = board.object_points()
+    fittable = [i for i, view in enumerate(views) if _view_pose(objects[view.ids], view.pixels, K, dist) is not None]
+    if len(fittable) < _MIN_INTRINSIC_VIEWS:
+        return None
+    result = _refine_views(board, [views[i] for i in fittable], K, dist, k3_free)
+    if result is None:
+        return None
+    rms, K_out, dist_out, kept_per_view = result
+    per_view = np.full(len(views), np.inf)
+    per_view[fittable] = kept_per_view
+    return rms, K_out, dist_out, per_view
+
+
+def _refine_views(
+    board: Board, views: Sequence[ViewDetection], K: np.ndarray, dist: np.ndarray, k3_free: bool
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
     """Least-squares intrinsics from a starting K and dist: RMS, K, dist (5,), per-view RMS (V,); None if stuck.
 
     Every view's pose starts from :func:`_view_pose` under the starting intrinsics; then all are solved

@@ -685,3 +685,30 @@ def test_bad_output_and_intrinsics(plain_set: tuple[Path, Rig], tmp_path: Path) 
     with pytest.raises(CalibrationInputError, match="cam0: images are 640x480 but the --intrinsics of cam0 are for"):
         calibrate_boards(source, tmp_path / "rig.yaml", intrinsics=small)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_view_without_a_fittable_pose_is_rejected_not_fatal() -> None:
+    """One degenerate view (all corners at one pixel, so no pose) must not sink the camera's intrinsics."""
+    from mvcap.board import SAMPLE_BOARD
+    from mvcap.board_render import sample_board_poses
+    from mvcap.calibrate import ViewDetection, calibrate_intrinsics
+    from mvcap.camera import load_rig
+
+    camera = load_rig(REPO / "calib" / "sample_rig_truth.yaml")["cam0"]
+    objects = SAMPLE_BOARD.object_points()
+    poses = sample_board_poses(load_rig(REPO / "calib" / "sample_rig_truth.yaml"), SAMPLE_BOARD, 12,
+                               np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    views = []
+    for frame, pose in enumerate(poses):
+        pixels = camera.project(objects @ pose[:3, :3].T + pose[:3, 3])
+        inside = np.all(np.isfinite(pixels), axis=1) & np.all((pixels >= 0) & (pixels < camera.image_size), axis=1)
+        if inside.sum() >= 0.6 * len(objects):
+            ids = np.flatnonzero(inside)
+            views.append(ViewDetection(camera.name, frame, f"synthetic#{frame}", camera.image_size, ids,
+                                       pixels[ids] + rng.normal(0, 0.05, (ids.size, 2)), "plain"))
+    degenerate = ViewDetection(camera.name, 99, "synthetic#99", camera.image_size, views[0].ids,
+                               np.tile([[640.0, 360.0]], (views[0].ids.size, 1)), "plain")
+    fit = calibrate_intrinsics(SAMPLE_BOARD, [*views, degenerate], camera.image_size, camera.name, 0)
+    assert 99 in fit.rejected
+    assert abs(fit.camera.K[0, 0] / camera.K[0, 0] - 1) < 0.002  # the other views still give a 0.2 % focal
