@@ -403,7 +403,8 @@ def holdout_rms(board: Board, rig: Rig, views: Sequence[View]) -> np.ndarray:
     index = {name: i for i, name in enumerate(rig.names)}
     objects = board.object_points()
     used = [view for frame in frames for view in by_frame[frame]]
-    point_frame = np.concatenate([np.full(v.ids.size, frames.index(v.frame)) for v in used])
+    frame_index = {frame: i for i, frame in enumerate(frames)}
+    point_frame = np.concatenate([np.full(v.ids.size, frame_index[v.frame]) for v in used])
     point_camera = np.concatenate([np.full(v.ids.size, index[v.camera]) for v in used])
     point_object = objects[np.concatenate([v.ids for v in used])]
     pixels = np.concatenate([v.pixels for v in used])
@@ -504,14 +505,23 @@ def _summary_row(dataset: Dataset, outcome: Outcome) -> list[str]:
 
 
 def per_camera_table(dataset: Dataset, outcomes: Sequence[Outcome]) -> str:
-    header = ["intrinsics", "method", *(f"{name}" for name in dataset.rig.names[1:])]
+    """Markdown table, one row per method: each camera's centre and rotation error (relative to the first
+    camera), signed focal error and held-out reprojection RMS."""
+    header = ["start intrinsics", "method", *dataset.rig.names]
     rows = []
     for outcome in outcomes:
-        if outcome.failure is not None or outcome.centre_mm is None or outcome.rotation_deg is None:
+        if outcome.failure is not None:
             continue
-        rows.append([outcome.intrinsics, outcome.method] + [
-            f"{c:.2f} mm, {r:.3f}°" for c, r in zip(outcome.centre_mm[1:], outcome.rotation_deg[1:], strict=True)
-        ])
+        assert outcome.centre_mm is not None and outcome.rotation_deg is not None
+        assert outcome.focal_percent is not None and outcome.holdout_rms_px is not None
+        cells = [
+            ("reference" if index == 0 else f"{centre:.2f} mm, {rotation:.3f}°")
+            + f"<br>f {focal:+.3f} %, {rms:.3f} px"
+            for index, (centre, rotation, focal, rms) in enumerate(zip(
+                outcome.centre_mm, outcome.rotation_deg, outcome.focal_percent, outcome.holdout_rms_px, strict=True
+            ))
+        ]
+        rows.append([outcome.intrinsics, outcome.method, *cells])
     return table(header, rows)
 
 
@@ -670,8 +680,8 @@ def _markdown(
         f" --seed {args.seed}" if args.seed else "") + (f" --repeats {args.repeats}" if args.repeats != 3 else "")
     rows = [_summary_row(dataset, outcome) for dataset, outcomes in results for outcome in outcomes]
     details = [
-        f"**{dataset.rig_label}, {dataset.data_label}**: centre and rotation error of each camera relative to "
-        f"{dataset.rig.names[0]}\n\n" + per_camera_table(dataset, outcomes)
+        f"**{dataset.rig_label}, {dataset.data_label}**: centre and rotation error relative to "
+        f"{dataset.rig.names[0]}, focal error, held-out reprojection RMS\n\n" + per_camera_table(dataset, outcomes)
         for dataset, outcomes in results
     ]
     return (

@@ -283,18 +283,28 @@ class UndistortStage(Stage):
 # triangulate
 
 
-class DltTriangulateStage(Stage):
-    """Linear (DLT) triangulation over all views of every keypoint, the least-squares baseline."""
+class _TriangulateStage(Stage):
+    """What both triangulation methods share: the count of keypoints left untriangulated."""
 
-    slot, method = "triangulate", "dlt"
-    defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
-    reads = (NORMALIZED.topic, DETECTIONS.topic)
+    slot = "triangulate"
     writes = (POINTS3D,)
     _keypoints = 0
     _untriangulated = 0
 
     def summary(self) -> dict[str, Any]:
         return {"keypoints": self._keypoints, "untriangulated (fewer than min_views views)": self._untriangulated}
+
+    def _count(self, points: np.ndarray) -> None:
+        self._keypoints += points.shape[0] * points.shape[1]
+        self._untriangulated += int(np.count_nonzero(~np.isfinite(points[..., 0])))
+
+
+class DltTriangulateStage(_TriangulateStage):
+    """Linear (DLT) triangulation over all views of every keypoint, the least-squares baseline."""
+
+    method = "dlt"
+    defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
+    reads = (NORMALIZED.topic, DETECTIONS.topic)
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         normalized = inputs[NORMALIZED.topic]["points"]  # (B, C, 21, 2)
@@ -307,8 +317,7 @@ class DltTriangulateStage(Stage):
         points = triangulate_dlt(extrinsics, per_point, valid)
         points[n_views < max(2, self.params["min_views"])] = np.nan
         errors = reprojection_errors(rig, points, np.swapaxes(pixels, 1, 2))
-        self._keypoints += points.shape[0] * points.shape[1]
-        self._untriangulated += int(np.count_nonzero(~np.isfinite(points[..., 0])))
+        self._count(points)
         return {POINTS3D.topic: _frame_header(inputs[NORMALIZED.topic]) | {
             "points": points,
             "n_views": np.where(np.isfinite(points[..., 0]), n_views, 0),
@@ -318,23 +327,17 @@ class DltTriangulateStage(Stage):
         }}
 
 
-class RobustTriangulateStage(Stage):
+class RobustTriangulateStage(_TriangulateStage):
     """Outlier-proof triangulation: best-supported camera pair per point, refit on the consistent views.
 
     See :func:`mvcap.triangulation.triangulate_robust`; detection scores weight the refit.
     """
 
-    slot, method = "triangulate", "robust"
+    method = "robust"
     defaults: ClassVar[dict[str, Any]] = {
         "threshold_px": None, "noise_px": 1.0, "min_views": 2, "max_pairs": 28, "refine": True,
     }
     reads = (DETECTIONS.topic,)
-    writes = (POINTS3D,)
-    _keypoints = 0
-    _untriangulated = 0
-
-    def summary(self) -> dict[str, Any]:
-        return {"keypoints": self._keypoints, "untriangulated (fewer than min_views views)": self._untriangulated}
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         from mvcap.triangulation import triangulate_robust
@@ -347,8 +350,7 @@ class RobustTriangulateStage(Stage):
             noise_px=self.params["noise_px"], min_views=self.params["min_views"],
             max_pairs=self.params["max_pairs"], refine=self.params["refine"], seed=self.context.seed,
         )
-        self._keypoints += result.points.shape[0] * result.points.shape[1]
-        self._untriangulated += int(np.count_nonzero(~np.isfinite(result.points[..., 0])))
+        self._count(result.points)
         return {POINTS3D.topic: _frame_header(detections) | {
             "points": result.points,
             "n_views": result.n_views,
