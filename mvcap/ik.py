@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from mvcap.hand import ABDUCTION_SIGN, FINGER_KEYPOINTS, N_JOINTS, N_KEYPOINTS, HandModel
-from mvcap.objective import hand_error, observation_weights
+from mvcap.objective import CHAIN_DEPENDENCE, hand_error, observation_weights
 
 __all__ = ["FINGERTIP_KEYPOINTS", "IKResult", "finger_jacobian", "ik_lm"]
 
@@ -36,9 +36,6 @@ __all__ = ["FINGERTIP_KEYPOINTS", "IKResult", "finger_jacobian", "ik_lm"]
 FINGERTIP_KEYPOINTS = FINGER_KEYPOINTS[:, -1]
 # The three moving keypoints of each finger (after its palm-fixed base), shape (5, 3).
 _MOVING_KEYPOINTS = FINGER_KEYPOINTS[:, 1:]
-# Which of a finger's angles [base flex, base abd, middle flex, distal flex] move each of its moving
-# keypoints (e.g. PIP, DIP, tip), shape (3, 4).
-_CHAIN_DEPENDENCE = np.array([[1, 1, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1]], dtype=bool)
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,6 +160,8 @@ def ik_lm(
     initial: np.ndarray,
     *,
     fingertips_only: bool = False,
+    prior_mean: np.ndarray | None = None,
+    prior_weights: np.ndarray | None = None,
     max_nfev: int = 100,
     ftol: float = 1e-10,
 ) -> IKResult:
@@ -193,6 +192,11 @@ def ik_lm(
         Fit only the five fingertips (the paper's multi-camera variant). Each finger then has as many
         free angles as its tip has coordinates (the thumb one more), so the IK has several exact
         solutions in general and the one found depends on ``initial``.
+    prior_mean : array, shape (20,), optional
+        Angles ``mu`` of the prior term of ``e`` (typically theta(t-1)).
+    prior_weights : array, shape (20,), optional
+        Its weights ``lambda`` (m^2 / rad^2), e.g. non-zero for :func:`mvcap.objective.unobserved_joints`.
+        The prior enters as extra residuals ``sqrt(lambda_j) (theta_j - mu_j)``.
     max_nfev : int
         Budget of residual evaluations.
     ftol : float
@@ -229,8 +233,15 @@ def ik_lm(
         not_tips = _MOVING_KEYPOINTS[:, :-1].ravel()
         used_weights[not_tips] = 0.0
 
+    if prior_weights is not None:
+        prior_weights = np.asarray(prior_weights, dtype=np.float64)
+        prior_mean = np.asarray(prior_mean, dtype=np.float64)
+        if prior_weights.shape != (N_JOINTS,) or prior_mean.shape != (N_JOINTS,):
+            raise ValueError(f"prior_mean and prior_weights must have shape ({N_JOINTS},)")
+
     def error_of(free: np.ndarray) -> float:
-        return float(hand_error(model, rotation, translation, model.expand(free), observed, used_weights))
+        return float(hand_error(model, rotation, translation, model.expand(free), observed, used_weights,
+                                prior_mean=prior_mean, prior_weights=prior_weights))
 
     initial_error = error_of(start)
     moving_weights = used_weights[_MOVING_KEYPOINTS].ravel()  # (15,)
@@ -238,9 +249,13 @@ def ik_lm(
     # d angles / d free, shape (20, n_free): expand() is linear.
     expansion = model.expand(np.eye(len(start))).T
     dependence = np.zeros((5, 3, 5, 4), dtype=bool)
-    dependence[np.arange(5), :, np.arange(5), :] = _CHAIN_DEPENDENCE
+    dependence[np.arange(5), :, np.arange(5), :] = CHAIN_DEPENDENCE
     free_dependence = (dependence.reshape(15, N_JOINTS).astype(np.float64) @ np.abs(expansion)) > 0
-    active = np.flatnonzero(free_dependence[rows].any(axis=0))
+    # Prior residuals sqrt(lambda_j) (angle_j - mu_j); angle = expansion @ free, so their Jacobian is linear.
+    prior_rows = np.zeros((0, len(start))) if prior_weights is None else (
+        np.sqrt(prior_weights)[:, None] * expansion)[prior_weights > 0]
+    prior_offsets = np.zeros(0) if prior_weights is None else (np.sqrt(prior_weights) * prior_mean)[prior_weights > 0]
+    active = np.flatnonzero(free_dependence[rows].any(axis=0) | (np.abs(prior_rows) > 0).any(axis=0))
     if active.size == 0:
         return IKResult(model.expand(start), start, initial_error, initial_error, 0, True)
 
@@ -251,7 +266,8 @@ def ik_lm(
     # scipy's exact trust-region solver converges only linearly (100+ evaluations instead of ~6) on
     # problems with fewer residuals than unknowns, e.g. the five tips (15) against 16 angles; zero
     # residuals appended up to the number of unknowns change nothing but the shape and cure that.
-    padding = max(0, active.size - 3 * rows.size)
+    padding = max(0, active.size - 3 * rows.size - len(prior_rows))
+    active_prior = prior_rows[:, active]
     cache: dict[str, np.ndarray] = {}
 
     def evaluate(x: np.ndarray) -> None:
@@ -266,8 +282,8 @@ def ik_lm(
         cache["x"] = x.copy()
         scaled_residuals = ((positions.reshape(15, 3)[rows] - targets) * row_scale).ravel()
         scaled_jacobian = (by_free * row_scale[:, :, None]).reshape(-1, active.size)
-        cache["residuals"] = np.concatenate([scaled_residuals, np.zeros(padding)])
-        cache["jacobian"] = np.concatenate([scaled_jacobian, np.zeros((padding, active.size))])
+        cache["residuals"] = np.concatenate([scaled_residuals, prior_rows @ free - prior_offsets, np.zeros(padding)])
+        cache["jacobian"] = np.concatenate([scaled_jacobian, active_prior, np.zeros((padding, active.size))])
 
     def residuals(x: np.ndarray) -> np.ndarray:
         evaluate(x)

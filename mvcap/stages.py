@@ -37,11 +37,13 @@ from mvcap.hand import (
     N_JOINTS,
     PALM_KEYPOINTS,
     HandModel,
+    clip_to_limits,
     forward_kinematics,
 )
 from mvcap.ik import ik_lm
-from mvcap.objective import hand_error
-from mvcap.pose import fit_rigid, ls_palm_pose
+from mvcap.ik_ga import ik_ga
+from mvcap.objective import FitProblem, unobserved_joints
+from mvcap.pose import fit_rigid, lms_rigid
 from mvcap.session import matrix_to_quaternion, quaternion_to_matrix
 from mvcap.topics import Batch, Field, TopicSpec
 from mvcap.triangulation import extrinsic_matrices, reprojection_errors, triangulate_dlt
@@ -116,7 +118,10 @@ PALM_POSE = TopicSpec(
 JOINTS = TopicSpec(
     "/ik/joints", "mvcap.JointAngles",
     "Joint angles from the last L(R, T) step of the frame, radians, in mvcap.hand.JOINT_NAMES order.",
-    (Field("angles", (N_JOINTS,), "float", "joint angles, radians", nullable=True),),
+    (
+        Field("angles", (N_JOINTS,), "float", "joint angles, radians", nullable=True),
+        Field("unobserved", (N_JOINTS,), "bool", "no observed keypoint constrains the joint: held at theta(t-1)"),
+    ),
 )
 STATE = TopicSpec(
     "/solve/state", "mvcap.HandSolution",
@@ -127,9 +132,9 @@ STATE = TopicSpec(
         Field("translation", (3,), "float", "palm translation, metres", nullable=True),
         Field("angles", (N_JOINTS,), "float", "joint angles, radians (JOINT_NAMES order)", nullable=True),
         Field("keypoints", (21, 3), "float", "fitted model keypoints, world metres", nullable=True),
-        Field("error", (), "float", "final e: sum of squared 3D residuals of the used keypoints, m^2",
-              nullable=True),
-        Field("n_inliers", (), "int", "keypoints used in e"),
+        Field("error", (), "float", "final e (truncated squared 3D residuals plus prior), m^2", nullable=True),
+        Field("n_inliers", (), "int", "observed keypoints within the truncation radius of the solution"),
+        Field("partial", (), "bool", "some joints were constrained by no observed keypoint (held at theta(t-1))"),
     ),
 )
 ITERATIONS = TopicSpec(
@@ -477,17 +482,52 @@ class OperatorStage(Stage):
 
 
 class LsPoseStage(OperatorStage):
-    """G(theta), least squares: closed-form rigid fit of the model keypoints FK(theta) to the observed."""
+    """G(theta), least squares: closed-form rigid fit of the model keypoints FK(theta) to the observed.
+
+    With the robust (truncated) e, G refits on the keypoints within the truncation radius of the current pose,
+    which never increases e, until that inlier set stops changing (at most ``refits`` times). A second
+    candidate starts from the fit to every observed keypoint, which reaches the right pose when the hand moved
+    farther than the radius since the last frame; G returns the candidate with the lower e.
+    """
 
     slot, method = "pose", "ls"
+    defaults: ClassVar[dict[str, Any]] = {"refits": 3}
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (PALM_POSE,)
 
-    def fit(self, model: HandModel, angles: np.ndarray, observed: np.ndarray, weights: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pose (R (3, 3), T (3,)) and the weights it used, shape (21,)."""
-        rotation, translation = ls_palm_pose(model, angles, observed, weights)
-        return rotation, translation, weights
+    def fit(self, problem: FitProblem, angles: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+            seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose (R (3, 3), T (3,)) for the angles (20,), starting from the current pose."""
+        keypoints = problem.keypoints(angles)
+        best = self._refit(problem, keypoints, rotation, translation)
+        if problem.radius is not None:
+            best = self._better(problem, keypoints, best, fit_rigid(keypoints, problem.observed, problem.weights))
+        return best
+
+    def _better(self, problem: FitProblem, keypoints: np.ndarray, best: tuple[np.ndarray, np.ndarray],
+                start: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The better by e of ``best`` and the refit from ``start``, poses (R (3, 3), T (3,))."""
+        if not np.all(np.isfinite(start[0])):
+            return best
+        candidate = self._refit(problem, keypoints, *start)
+        better = problem.pose_error(*candidate, keypoints) < problem.pose_error(*best, keypoints)
+        return candidate if better else best
+
+    def _refit(self, problem: FitProblem, keypoints: np.ndarray, rotation: np.ndarray, translation: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        error = problem.pose_error(rotation, translation, keypoints)
+        weights = problem.inliers(rotation, translation, keypoints)
+        for _ in range(self.params["refits"] if problem.radius is not None else 1):
+            new_rotation, new_translation = fit_rigid(keypoints, problem.observed, weights)
+            new_error = problem.pose_error(new_rotation, new_translation, keypoints)
+            if not new_error <= error:  # also NaN: fewer than 3 inliers
+                break
+            rotation, translation, error = new_rotation, new_translation, new_error
+            new_weights = problem.inliers(rotation, translation, keypoints)
+            if np.array_equal(new_weights, weights):
+                break
+            weights = new_weights
+        return rotation, translation
 
 
 class LmsPoseStage(LsPoseStage):
@@ -495,55 +535,140 @@ class LmsPoseStage(LsPoseStage):
 
     The model points are FK(theta): the palm keypoints and the finger keypoints the current joint angles
     predict, so finger points that no longer fit an out-of-date model become outliers rather than tilting the
-    palm (Wu & Huang 1999, Sec. 3.2). See :func:`mvcap.pose.lms_palm_pose`.
+    palm (Wu & Huang 1999, Sec. 3.2; :func:`mvcap.pose.lms_rigid`). The LMS pose, refitted on the keypoints
+    within the truncation radius, competes with the least-squares candidates: G returns the one with the lower
+    e, so a least-median consensus on the wrong points (most fingers out of date) cannot replace a better pose.
+    LMS is drawn only when the least-squares candidate leaves some observed keypoint outside the radius.
     """
 
     method = "lms"
     defaults: ClassVar[dict[str, Any]] = {"n_subsets": None, "outlier_fraction": 0.5, "confidence": 0.99,
-                                          "cutoff": 2.5}
+                                          "cutoff": 2.5, "refits": 3}
 
-    def fit(self, model: HandModel, angles: np.ndarray, observed: np.ndarray, weights: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from mvcap.pose import lms_palm_pose
-
-        result = lms_palm_pose(model, angles, observed, weights, seed=self.context.seed, **self.params)
-        return result.rotation, result.translation, weights * result.inliers
+    def fit(self, problem: FitProblem, angles: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+            seed: int) -> tuple[np.ndarray, np.ndarray]:
+        best = super().fit(problem, angles, rotation, translation, seed)
+        keypoints = problem.keypoints(angles)
+        if np.array_equal(problem.inliers(*best, keypoints), problem.weights):
+            # Every observed keypoint is within the radius: no outliers for LMS to find, and the least-squares
+            # pose is already the minimum of e for these angles (e is the plain LS error around it).
+            return best
+        options = {key: value for key, value in self.params.items() if key != "refits"}
+        lms = lms_rigid(keypoints, problem.observed, problem.weights, seed=seed, **options)
+        return self._better(problem, keypoints, best, (lms.rotation, lms.translation))
 
 
 class LmIkStage(OperatorStage):
-    """L(R, T), gradient baseline: bounded Levenberg-Marquardt-style least squares from theta(t-1)."""
+    """L(R, T), gradient baseline: bounded Levenberg-Marquardt-style least squares from the current angles.
+
+    With the robust e it fits the keypoints within the truncation radius at the start (which never increases e).
+    """
 
     slot, method = "ik", "lm"
     defaults: ClassVar[dict[str, Any]] = {"max_nfev": 100, "fingertips_only": False}
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (JOINTS,)
 
-    def solve(self, model: HandModel, rotation: np.ndarray, translation: np.ndarray, observed: np.ndarray,
-              weights: np.ndarray, initial: np.ndarray) -> np.ndarray:
-        """Joint angles (20,) from the free angles ``initial`` (16,) with the pose fixed."""
-        result = ik_lm(model, rotation, translation, observed, weights, initial,
-                       fingertips_only=self.params["fingertips_only"], max_nfev=self.params["max_nfev"])
+    def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
+              seeds: np.ndarray, seed: int) -> np.ndarray:
+        """Joint angles (20,) for the fixed pose, from ``angles`` (20,); ``seeds`` (S, 20) are other starts."""
+        return self._polish(problem, rotation, translation, angles)
+
+    def _polish(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray
+                ) -> np.ndarray:
+        # Two candidates, as in G: the fit to the keypoints within the radius, and (robust e only) the fit to every
+        # observed keypoint, which catches fingers that moved farther than the radius since the last frame.
+        inliers = problem.inliers(rotation, translation, problem.keypoints(angles))
+        best = self._fit(problem, rotation, translation, angles, inliers)
+        if problem.radius is not None:
+            candidate = self._fit(problem, rotation, translation, angles, problem.weights)
+            if problem.error(rotation, translation, candidate) < problem.error(rotation, translation, best):
+                best = candidate
+        return best
+
+    def _fit(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
+             weights: np.ndarray) -> np.ndarray:
+        return ik_lm(problem.model, rotation, translation, problem.observed, weights, problem.model.free(angles),
+                     prior_mean=problem.prior_mean, prior_weights=problem.prior_weights,
+                     max_nfev=self.params["max_nfev"]).angles
+
+
+class GaIkStage(LmIkStage):
+    """L(R, T), the paper's genetic algorithm per finger (Gray-coded angles, elitism), seeded with theta(t-1).
+
+    See :func:`mvcap.ik_ga.ik_ga`. Its fitness is each finger's share of the frame's e, robust terms and prior
+    included, so the GA minimises the same e as G.
+    """
+
+    method = "ga"
+    defaults: ClassVar[dict[str, Any]] = {
+        "bits": 8, "population": 32, "generations": 40, "patience": 8, "elite": 2, "crossover_rate": 0.9,
+        "mutation_rate": None, "fingertips_only": False,
+    }
+
+    def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
+              seeds: np.ndarray, seed: int) -> np.ndarray:
+        options = {key: value for key, value in self.params.items() if key in _GA_OPTIONS}
+        result = ik_ga(problem.model, rotation, translation, problem.observed, problem.weights,
+                       np.vstack([angles[None], seeds]), radius=problem.radius, prior_mean=problem.prior_mean,
+                       prior_weights=problem.prior_weights, seed=seed, **options)
         return result.angles
+
+
+_GA_OPTIONS = ("bits", "population", "generations", "patience", "elite", "crossover_rate", "mutation_rate")
+
+
+class GaLmIkStage(GaIkStage):
+    """L(R, T): the genetic algorithm's answer polished by the gradient method (off the GA's angle grid)."""
+
+    method = "ga+lm"
+    defaults: ClassVar[dict[str, Any]] = GaIkStage.defaults | {"max_nfev": 100}
+
+    def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
+              seeds: np.ndarray, seed: int) -> np.ndarray:
+        coarse = super().solve(problem, rotation, translation, angles, seeds, seed)
+        if not problem.error(rotation, translation, coarse) <= problem.error(rotation, translation, angles):
+            coarse = angles
+        return self._polish(problem, rotation, translation, coarse)
 
 
 # --------------------------------------------------------------------------------------------------
 # solve
 
 
+@dataclass
+class FrameSolution:
+    """One frame's result of :class:`AlternatingSolveStage`."""
+
+    rotation: np.ndarray  # (3, 3)
+    translation: np.ndarray  # (3,)
+    angles: np.ndarray  # (20,)
+    inliers: np.ndarray  # (21,) weights of the keypoints within the radius at the solution
+    unobserved: np.ndarray  # (20,) bool: joints held at theta(t-1) by the prior
+    errors: list[float]  # e^0, then after each step
+    iterations: int
+    converged: bool
+
+
 class AlternatingSolveStage(Stage):
     """The two-step iteration per frame: R, T = G(theta); theta = L(R, T); until e stops decreasing.
 
-    e(R, T, theta) is the weighted sum of squared 3D distances between the model keypoints
-    FK(theta) placed at (R, T) and the triangulated keypoints (:func:`mvcap.objective.hand_error`);
-    both operators minimise it and a step is kept only if it does not increase e, so the sequence
-    e^0 >= e^1 >= ... holds on every frame (the paper's convergence theorem). Frame t starts from the
-    solution of t-1; the first frame (and any frame after an unsolved one) starts from the paper's
-    all-zero hand state, with the palm pose fitted to the six palm keypoints.
+    e(R, T, theta) (:mod:`mvcap.objective`) is the sum over the observed keypoints of the truncated squared 3D
+    distance between the model keypoint FK(theta) placed at (R, T) and the triangulated one (truncation radius
+    ``robust_radius_mm``; null gives the plain least-squares e), plus a prior holding joints that no observed
+    keypoint constrains at theta(t-1). It is fixed for the frame, and both operators minimise it. A step is
+    kept only if it does not increase e, so e^0 >= e^1 >= ... holds on every frame (the paper's convergence
+    theorem). Frame t starts from the solution of t-1; the first frame (and any frame after an unsolved one)
+    starts from the paper's all-zero hand state with the palm pose fitted to the six palm keypoints, and then
+    takes an L step before the first G step (G on an all-zero model of a flexed hand would fit fingers as palm).
+    The iteration stops when one G+L round lowers e by at most ``tolerance`` times its value, or after
+    ``max_iterations`` rounds.
     """
 
     slot, method = "solve", "alternate"
     defaults: ClassVar[dict[str, Any]] = {
-        "max_iterations": 10, "tolerance": 1e-3, "min_palm_points": 3, "restart_after_unsolved": True,
+        "max_iterations": 15, "tolerance_mm": 0.2, "robust_radius_mm": 10.0, "prior_weight": 1e-4,
+        "min_palm_points": 3, "restart_after_unsolved": True,
     }
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (STATE, ITERATIONS, PALM_POSE, JOINTS)
@@ -551,14 +676,15 @@ class AlternatingSolveStage(Stage):
     def __init__(self, params: Mapping[str, Any], context: StageContext, pose: LsPoseStage, ik: LmIkStage) -> None:
         super().__init__(params, context)
         self.pose, self.ik = pose, ik
-        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._counts = {"frames": 0, "unsolved": 0, "converged": 0, "iterations": 0}
+        self._history: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # solutions of t-2, t-1
+        self._counts = {"frames": 0, "unsolved": 0, "converged": 0, "iterations": 0, "partial": 0}
 
     def summary(self) -> dict[str, Any]:
         solved = self._counts["frames"] - self._counts["unsolved"]
         return {"frames": self._counts["frames"], "unsolved": self._counts["unsolved"],
                 "converged (by the threshold, not the cap)": self._counts["converged"],
-                "mean iterations": round(self._counts["iterations"] / solved, 3) if solved else None}
+                "mean iterations": round(self._counts["iterations"] / solved, 3) if solved else None,
+                "partial (joints held at t-1)": self._counts["partial"]}
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         points = inputs[POINTS3D.topic]
@@ -570,9 +696,9 @@ class AlternatingSolveStage(Stage):
         state = _frame_header(points) | {
             "solved": np.zeros(n, bool), "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
             "angles": np.full((n, N_JOINTS), np.nan), "keypoints": np.full((n, 21, 3), np.nan),
-            "error": np.full(n, np.nan), "n_inliers": np.zeros(n, np.int64),
+            "error": np.full(n, np.nan), "n_inliers": np.zeros(n, np.int64), "partial": np.zeros(n, bool),
         }
-        width = 2 * self.params["max_iterations"] + 1
+        width = 2 * self.params["max_iterations"] + 2
         iterations = _frame_header(points) | {
             "errors": np.full((n, width), np.nan), "iterations": np.zeros(n, np.int64), "converged": np.zeros(n, bool),
         }
@@ -580,80 +706,126 @@ class AlternatingSolveStage(Stage):
             "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
             "inliers": np.zeros((n, 21), bool), "residual_mm": np.full((n, 21), np.nan),
         }
-        joints = _frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan)}
+        joints = _frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan),
+                                          "unobserved": np.zeros((n, N_JOINTS), bool)}
         for i in range(n):
             result = self._solve_frame(model, points["points"][i], int(points["frame"][i]))
             self._counts["frames"] += 1
             if result is None:
                 self._counts["unsolved"] += 1
                 continue
-            rotation, translation, angles, weights, errors, converged = result
-            self._counts["converged"] += int(converged)
-            self._counts["iterations"] += (len(errors) - 1) // 2
-            keypoints = forward_kinematics(model, angles, rotation, translation)
-            quaternion = matrix_to_quaternion(rotation)
+            self._counts["converged"] += int(result.converged)
+            self._counts["iterations"] += result.iterations
+            self._counts["partial"] += int(result.unobserved.any())
+            keypoints = forward_kinematics(model, result.angles, result.rotation, result.translation)
+            quaternion = matrix_to_quaternion(result.rotation)
             state["solved"][i] = True
-            state["rotation"][i], state["translation"][i], state["angles"][i] = quaternion, translation, angles
-            state["keypoints"][i], state["error"][i] = keypoints, errors[-1]
-            state["n_inliers"][i] = int(np.count_nonzero(weights))
-            iterations["errors"][i, : len(errors)] = errors
-            iterations["iterations"][i] = (len(errors) - 1) // 2
-            iterations["converged"][i] = converged
-            pose["rotation"][i], pose["translation"][i], pose["inliers"][i] = quaternion, translation, weights > 0
+            state["rotation"][i], state["translation"][i] = quaternion, result.translation
+            state["angles"][i], state["keypoints"][i], state["error"][i] = result.angles, keypoints, result.errors[-1]
+            state["n_inliers"][i] = int(np.count_nonzero(result.inliers))
+            state["partial"][i] = result.unobserved.any()
+            iterations["errors"][i, : len(result.errors)] = result.errors
+            iterations["iterations"][i], iterations["converged"][i] = result.iterations, result.converged
+            pose["rotation"][i], pose["translation"][i] = quaternion, result.translation
+            pose["inliers"][i] = result.inliers > 0
             pose["residual_mm"][i] = np.linalg.norm(keypoints - points["points"][i], axis=-1) * 1e3
-            joints["angles"][i] = angles
+            joints["angles"][i], joints["unobserved"][i] = result.angles, result.unobserved
         return {STATE.topic: state, ITERATIONS.topic: iterations, PALM_POSE.topic: pose, JOINTS.topic: joints}
 
-    def _solve_frame(self, model: HandModel, observed: np.ndarray, frame: int):
+    def _problem(self, model: HandModel, observed: np.ndarray) -> tuple[FitProblem, np.ndarray]:
         weights = np.isfinite(observed[:, 0]).astype(np.float64)
         if self.ik.params["fingertips_only"]:
             # The paper's multi-camera variant: only the end-effectors (and the palm) enter e, in both steps.
             weights[np.setdiff1d(FINGER_KEYPOINTS[:, 1:3], PALM_KEYPOINTS)] = 0.0
-        palm_weights = np.zeros(21)
-        palm_weights[PALM_KEYPOINTS] = weights[PALM_KEYPOINTS]
+        radius = self.params["robust_radius_mm"]
+        unobserved = unobserved_joints(weights)
+        prior_mean = prior_weights = None
+        if self._history and unobserved.any():
+            prior_mean, prior_weights = self._history[-1][2], self.params["prior_weight"] * unobserved
+        problem = FitProblem(model, observed, weights, None if radius is None else radius * 1e-3,
+                             prior_mean, prior_weights)
+        return problem, unobserved
+
+    def _solve_frame(self, model: HandModel, observed: np.ndarray, frame: int) -> FrameSolution | None:
+        problem, unobserved = self._problem(model, observed)
+        palm_weights = problem.weights[PALM_KEYPOINTS]
         if np.count_nonzero(palm_weights) < self.params["min_palm_points"]:
             log.warning("frame %d not solved: %d of 6 palm keypoints triangulated (need %d)", frame,
                         int(np.count_nonzero(palm_weights)), self.params["min_palm_points"])
             if self.params["restart_after_unsolved"]:
-                self._previous = None
+                self._history.clear()
             return None
-        if self._previous is None:
+        cold = not self._history
+        if cold:
             angles = np.zeros(N_JOINTS)
-            rotation, translation = fit_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights[PALM_KEYPOINTS])
+            rotation, translation = fit_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights)
             if not np.all(np.isfinite(rotation)):
                 log.warning("frame %d not solved: palm keypoints are degenerate (collinear)", frame)
                 return None
+            seeds = np.zeros((0, N_JOINTS))
         else:
-            rotation, translation, angles = self._previous
-        base_weights = weights
-        error = float(hand_error(model, rotation, translation, angles, observed, weights))
+            rotation, translation, angles = self._start(problem)
+            seeds = self._history[-1][2][None]
+        # One seed per step, from the run's seed and the frame number: replaying one frame reproduces it.
+        step_seeds = np.random.SeedSequence([self.context.seed, frame]).generate_state(
+            2 * self.params["max_iterations"] + 1)
+        error = problem.error(rotation, translation, angles)
         errors = [error]
-        converged = False
-        for _ in range(self.params["max_iterations"]):
-            start = error
-            # G(theta): keep the new pose only if it does not increase e (it cannot, up to rounding). A robust G
-            # (LMS) also decides which keypoints are inliers; e of this iteration is over those.
-            new_rotation, new_translation, used = self.pose.fit(model, angles, observed, base_weights)
-            if np.all(np.isfinite(new_rotation)):
-                if not np.array_equal(used, weights):
-                    weights = used
-                    error = float(hand_error(model, rotation, translation, angles, observed, weights))
-                    start = error
-                candidate = float(hand_error(model, new_rotation, new_translation, angles, observed, weights))
-                if candidate <= error:
-                    rotation, translation, error = new_rotation, new_translation, candidate
-            errors.append(error)
-            # L(R, T): the IK never returns a worse e than its start.
-            new_angles = self.ik.solve(model, rotation, translation, observed, weights, model.free(angles))
-            candidate = float(hand_error(model, rotation, translation, new_angles, observed, weights))
+        threshold = problem.n_used * (self.params["tolerance_mm"] * 1e-3) ** 2
+
+        def ik_step(step: int) -> None:
+            nonlocal angles, error
+            candidate_angles = self.ik.solve(problem, rotation, translation, angles, seeds, int(step_seeds[step]))
+            candidate = problem.error(rotation, translation, candidate_angles)
             if candidate <= error:
-                angles, error = new_angles, candidate
+                angles, error = candidate_angles, candidate
             errors.append(error)
-            if start - error <= self.params["tolerance"] * start:
+
+        if cold or self._fingers_out_of_date(problem, rotation, translation, angles):
+            ik_step(0)
+        converged = False
+        rounds = 0
+        for rounds in range(1, self.params["max_iterations"] + 1):
+            start = error
+            candidate_rotation, candidate_translation = self.pose.fit(problem, angles, rotation, translation,
+                                                                      int(step_seeds[2 * rounds - 1]))
+            candidate = problem.error(candidate_rotation, candidate_translation, angles)
+            if candidate <= error:
+                rotation, translation, error = candidate_rotation, candidate_translation, candidate
+            errors.append(error)
+            ik_step(2 * rounds)
+            if start - error <= threshold:
                 converged = True
                 break
-        self._previous = (rotation, translation, angles)
-        return rotation, translation, angles, weights, errors, converged
+        self._history = [*self._history[-1:], (rotation, translation, angles)]
+        inliers = problem.inliers(rotation, translation, problem.keypoints(angles))
+        return FrameSolution(rotation, translation, angles, inliers, unobserved & (problem.prior_weights is not None),
+                             errors, rounds, converged)
+
+    @staticmethod
+    def _fingers_out_of_date(problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray
+                             ) -> bool:
+        """The palm keypoints fit the start but some finger keypoint does not: the frame then begins with L.
+
+        G on out-of-date fingers can prefer a wrong palm: with most finger keypoints beyond the radius, a tilted
+        palm that brings one more keypoint within it lowers the truncated e (the paper's hard case).
+        """
+        if problem.radius is None:
+            return False
+        outside = (problem.weights > 0) & (problem.inliers(rotation, translation, problem.keypoints(angles)) == 0)
+        return not outside[PALM_KEYPOINTS].any() and outside.any()
+
+    def _start(self, problem: FitProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The start of frame t: the solution of t-1, or its constant-velocity extrapolation if that fits better."""
+        previous = self._history[-1]
+        if len(self._history) < 2:
+            return previous
+        (rotation_0, translation_0, angles_0), (rotation_1, translation_1, angles_1) = self._history
+        angles = clip_to_limits(2 * angles_1 - angles_0)
+        if problem.model.couple_dip:
+            angles = problem.model.expand(problem.model.free(angles))
+        predicted = (rotation_1 @ rotation_0.T @ rotation_1, 2 * translation_1 - translation_0, angles)
+        return predicted if problem.error(*predicted) < problem.error(*previous) else previous
 
 
 # --------------------------------------------------------------------------------------------------
@@ -733,8 +905,8 @@ STAGE_CLASSES: dict[tuple[str, str], type[Stage]] = {
     (cls.slot, cls.method): cls
     for cls in (
         SyncStage, RecordedKeypointsStage, UndistortStage, DltTriangulateStage, RobustTriangulateStage,
-        MedianHandModelStage,
-        DefaultHandModelStage, LsPoseStage, LmsPoseStage, LmIkStage, AlternatingSolveStage, CsvExportStage,
+        MedianHandModelStage, DefaultHandModelStage, LsPoseStage, LmsPoseStage, LmIkStage, GaIkStage, GaLmIkStage,
+        AlternatingSolveStage, CsvExportStage,
     )
 }
 SLOTS: tuple[str, ...] = ("sync", "keypoints2d", "undistort", "triangulate", "hand_model", "pose", "ik", "solve",

@@ -1,10 +1,8 @@
-# The default pipeline: outlier-proof triangulation, then the least-squares palm pose and gradient IK on the
-# cleaned points. The paper's LMS palm pose is available (--set pose.method=lms) but not yet the default: inside
-# the two-step iteration its inlier choice re-weights e, so a frame whose finger points are mostly out of date
-# can lock onto a wrong palm (demo: p95 palm error 33 deg vs 3 deg). One robust e shared by both steps comes with
-# the GA IK issue, which also replaces the gradient IK here.
+# The default pipeline: outlier-proof triangulation, then Wu & Huang's two-step iteration with their robust
+# operators: LMS palm pose G(theta) and genetic-algorithm IK L(R, T), both minimising one robust e (truncated
+# squared 3D distances, radius robust_radius_mm; docs/solve.md).
 name: hand_multicam
-description: default pipeline (robust triangulation, LS palm pose, gradient IK)
+description: default pipeline (robust triangulation, LMS palm pose, GA inverse kinematics)
 seed: 0
 stages:
   - stage: sync            # group per-camera messages into multi-view frames by capture time
@@ -21,14 +19,17 @@ stages:
   - stage: hand_model      # subject bone lengths: medians of triangulated segment lengths over the session
     method: median
     params: {side: right, min_samples: 10, couple_dip: true}
-  - stage: pose            # G(theta)
-    method: ls
-  - stage: ik              # L(R, T)
-    method: lm
-    params: {max_nfev: 100, fingertips_only: false}
-  - stage: solve           # alternate G and L per frame until e changes by less than tolerance (relative)
+  - stage: pose            # G(theta): the paper's Least Median of Squares palm pose (drawn when outliers remain)
+    method: lms
+    params: {n_subsets: null, outlier_fraction: 0.5, confidence: 0.99, cutoff: 2.5, refits: 3}
+  - stage: ik              # L(R, T): the paper's genetic algorithm per finger, seeded with theta(t-1)
+    method: ga
+    params: {bits: 8, population: 32, generations: 40, patience: 8, elite: 2, crossover_rate: 0.9,
+             mutation_rate: null, fingertips_only: false}
+  - stage: solve           # alternate G and L per frame until a round lowers e by < n (tolerance_mm)^2
     method: alternate
-    params: {max_iterations: 10, tolerance: 0.001, min_palm_points: 3, restart_after_unsolved: true}
+    params: {max_iterations: 15, tolerance_mm: 0.2, robust_radius_mm: 10.0, prior_weight: 1.0e-4,
+             min_palm_points: 3, restart_after_unsolved: true}
   - stage: export
     method: csv
     params: {filename: hand.csv}

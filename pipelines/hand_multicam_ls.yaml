@@ -23,9 +23,10 @@ stages:
   - stage: ik              # L(R, T)
     method: lm
     params: {max_nfev: 100, fingertips_only: false}
-  - stage: solve           # alternate G and L per frame until e changes by less than tolerance (relative)
+  - stage: solve           # alternate G and L per frame until e stops decreasing; plain least-squares e
     method: alternate
-    params: {max_iterations: 10, tolerance: 0.001, min_palm_points: 3, restart_after_unsolved: true}
+    params: {max_iterations: 15, tolerance_mm: 0.2, robust_radius_mm: null, prior_weight: 1.0e-4,
+             min_palm_points: 3, restart_after_unsolved: true}
   - stage: export
     method: csv
     params: {filename: hand.csv}

@@ -81,9 +81,9 @@ def test_invalid_definitions(edit, message):
 
 
 def test_overrides():
-    pipeline = with_overrides(load_pipeline(LS), ["ik.max_nfev=7", "solve.tolerance=1e-5", "seed=9"])
+    pipeline = with_overrides(load_pipeline(LS), ["ik.max_nfev=7", "solve.tolerance_mm=0.01", "seed=9"])
     assert pipeline.stage("ik").params["max_nfev"] == 7
-    assert pipeline.stage("solve").params["tolerance"] == 1e-5 and pipeline.seed == 9
+    assert pipeline.stage("solve").params["tolerance_mm"] == 0.01 and pipeline.seed == 9
     assert pipeline.config_hash != load_pipeline(LS).config_hash
     for bad, message in [("ik.max_nfev", "expected stage.param=value"), ("warp.speed=9", "no stage 'warp'"),
                          ("ik.speed=9", "has no parameter speed")]:
