@@ -668,7 +668,7 @@ class AlternatingSolveStage(Stage):
     slot, method = "solve", "alternate"
     defaults: ClassVar[dict[str, Any]] = {
         "max_iterations": 15, "tolerance_mm": 0.2, "robust_radius_mm": 10.0, "prior_weight": 1e-4,
-        "min_palm_points": 3, "restart_after_unsolved": True,
+        "min_palm_points": 3, "restart_after_unsolved": True, "restart_outliers": 3,
     }
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (STATE, ITERATIONS, PALM_POSE, JOINTS)
@@ -755,20 +755,41 @@ class AlternatingSolveStage(Stage):
             if self.params["restart_after_unsolved"]:
                 self._history.clear()
             return None
-        cold = not self._history
-        if cold:
-            angles = np.zeros(N_JOINTS)
-            rotation, translation = fit_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights)
-            if not np.all(np.isfinite(rotation)):
-                log.warning("frame %d not solved: palm keypoints are degenerate (collinear)", frame)
-                return None
-            seeds = np.zeros((0, N_JOINTS))
-        else:
-            rotation, translation, angles = self._start(problem)
-            seeds = self._history[-1][2][None]
         # One seed per step, from the run's seed and the frame number: replaying one frame reproduces it.
-        step_seeds = np.random.SeedSequence([self.context.seed, frame]).generate_state(
-            2 * self.params["max_iterations"] + 1)
+        steps = 2 * self.params["max_iterations"] + 1
+        step_seeds = np.random.SeedSequence([self.context.seed, frame]).generate_state(2 * steps)
+        previous_angles = self._history[-1][2] if self._history else np.zeros(N_JOINTS)
+        if self._history:
+            start = self._start(problem)
+            result = self._iterate(problem, start, self._fingers_out_of_date(problem, *start), step_seeds[:steps])
+        else:
+            result = None
+        if result is None or self._needs_restart(problem, result):
+            # A fresh start: the palm from the palm keypoints alone (LMS over their triples), the fingers by L
+            # first. It catches a frame whose start from t-1 leads into a wrong basin (many outliers left).
+            palm = lms_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights,
+                             seed=int(step_seeds[steps]), outlier_fraction=0.34)
+            if np.all(np.isfinite(palm.rotation)):
+                fresh = self._iterate(problem, (palm.rotation, palm.translation, previous_angles), True,
+                                      step_seeds[steps:])
+                if result is None or fresh.errors[-1] < result.errors[-1]:
+                    result = fresh
+        if result is None:
+            log.warning("frame %d not solved: palm keypoints are degenerate (collinear)", frame)
+            return None
+        self._history = [*self._history[-1:], (result.rotation, result.translation, result.angles)]
+        result.unobserved = unobserved & (problem.prior_weights is not None)
+        return result
+
+    def _needs_restart(self, problem: FitProblem, result: FrameSolution) -> bool:
+        limit = self.params["restart_outliers"]
+        return limit is not None and problem.n_used - int(np.count_nonzero(result.inliers)) >= limit
+
+    def _iterate(self, problem: FitProblem, start: tuple[np.ndarray, np.ndarray, np.ndarray], ik_first: bool,
+                 step_seeds: np.ndarray) -> FrameSolution:
+        """The two-step iteration from a start state (R, T, angles); ``ik_first`` begins with an L step."""
+        rotation, translation, angles = start
+        seeds = self._history[-1][2][None] if self._history else np.zeros((0, N_JOINTS))  # theta(t-1)
         error = problem.error(rotation, translation, angles)
         errors = [error]
         threshold = problem.n_used * (self.params["tolerance_mm"] * 1e-3) ** 2
@@ -781,12 +802,12 @@ class AlternatingSolveStage(Stage):
                 angles, error = candidate_angles, candidate
             errors.append(error)
 
-        if cold or self._fingers_out_of_date(problem, rotation, translation, angles):
+        if ik_first:
             ik_step(0)
         converged = False
         rounds = 0
         for rounds in range(1, self.params["max_iterations"] + 1):
-            start = error
+            round_start = error
             candidate_rotation, candidate_translation = self.pose.fit(problem, angles, rotation, translation,
                                                                       int(step_seeds[2 * rounds - 1]))
             candidate = problem.error(candidate_rotation, candidate_translation, angles)
@@ -794,13 +815,12 @@ class AlternatingSolveStage(Stage):
                 rotation, translation, error = candidate_rotation, candidate_translation, candidate
             errors.append(error)
             ik_step(2 * rounds)
-            if start - error <= threshold:
+            if round_start - error <= threshold:
                 converged = True
                 break
-        self._history = [*self._history[-1:], (rotation, translation, angles)]
         inliers = problem.inliers(rotation, translation, problem.keypoints(angles))
-        return FrameSolution(rotation, translation, angles, inliers, unobserved & (problem.prior_weights is not None),
-                             errors, rounds, converged)
+        return FrameSolution(rotation, translation, angles, inliers, np.zeros(N_JOINTS, bool), errors, rounds,
+                             converged)
 
     @staticmethod
     def _fingers_out_of_date(problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray
