@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import JOINT_LIMITS, HandModel, forward_kinematics
-from mvcap.objective import hand_error, hand_residuals, observation_weights
+from mvcap.hand import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, forward_kinematics
+from mvcap.objective import FitProblem, hand_error, hand_residuals, observation_weights, unobserved_joints
 
 MODEL = HandModel.default()
 
@@ -18,6 +18,12 @@ def random_states(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     translation = rng.uniform(-0.3, 0.3, (n, 3))
     angles = rng.uniform(JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1], (n, 20))
     return rotation, translation, angles
+
+
+def state(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One hand state and its exact keypoints."""
+    rotation, translation, angles = (a[0] for a in random_states(1, seed))
+    return rotation, translation, angles, forward_kinematics(MODEL, angles, rotation, translation)
 
 
 def test_zero_at_the_truth_and_vectorised_shapes():
@@ -103,3 +109,48 @@ def test_error_is_invariant_to_a_change_of_world_frame():
     error_moved = hand_error(MODEL, change @ rotation, translation @ change.T + offset, angles, moved)
     np.testing.assert_allclose(error_moved, error, rtol=1e-9)
     assert np.all(error > 0)
+
+
+def test_truncated_error_caps_each_keypoint_at_the_radius():
+    rotation, translation, angles, observed = state(4)
+    displaced = observed.copy()
+    displaced[8] += [0.05, 0.0, 0.0]  # 50 mm
+    displaced[12] += [0.0, 0.004, 0.0]  # 4 mm, inside a 10 mm radius
+    plain = hand_error(MODEL, rotation, translation, angles, displaced)
+    robust = hand_error(MODEL, rotation, translation, angles, displaced, radius=0.01)
+    assert plain == pytest.approx(0.05**2 + 0.004**2, rel=1e-9)
+    assert robust == pytest.approx(0.01**2 + 0.004**2, rel=1e-9)
+
+
+def test_prior_term():
+    rotation, translation, angles, observed = state(5)
+    weights = np.zeros(20)
+    weights[3] = 2.0
+    mean = angles.copy()
+    mean[3] += 0.1
+    e = hand_error(MODEL, rotation, translation, angles, observed, prior_mean=mean, prior_weights=weights)
+    assert e == pytest.approx(2.0 * 0.01, rel=1e-9)
+
+
+def test_fit_problem_matches_hand_error_and_finds_inliers():
+    rotation, translation, angles, observed = state(6)
+    observed = observed.copy()
+    observed[3] = np.nan
+    observed[16] += [0.0, 0.0, 0.03]
+    prior_mean, prior_weights = angles + 0.05, np.full(20, 1e-4)
+    problem = FitProblem(MODEL, observed, np.ones(21), 0.01, prior_mean, prior_weights)
+    expected = hand_error(MODEL, rotation, translation, angles, observed, radius=0.01, prior_mean=prior_mean,
+                          prior_weights=prior_weights)
+    assert problem.error(rotation, translation, angles) == pytest.approx(float(expected), rel=1e-12)
+    inliers = problem.inliers(rotation, translation, problem.keypoints(angles))
+    assert np.flatnonzero(inliers == 0).tolist() == [3, 16]
+    assert problem.n_used == 20
+
+
+def test_unobserved_joints():
+    weights = np.ones(21)
+    assert not unobserved_joints(weights).any()
+    weights[FINGER_KEYPOINTS[4, 1:]] = 0.0  # the whole pinky after its MCP
+    weights[FINGER_KEYPOINTS[0, 3]] = 0.0  # the thumb tip: its IP joint moves nothing else
+    assert np.flatnonzero(unobserved_joints(weights)).tolist() == [3, 16, 17, 18, 19]
+    assert unobserved_joints(np.zeros((2, 21))).shape == (2, 20)
