@@ -658,11 +658,8 @@ class AlternatingSolveStage(Stage):
     ``robust_radius_mm``; null gives the plain least-squares e), plus a prior holding joints that no observed
     keypoint constrains at theta(t-1). It is fixed for the frame, and both operators minimise it. A step is
     kept only if it does not increase e, so e^0 >= e^1 >= ... holds on every frame (the paper's convergence
-    theorem). Frame t starts from the solution of t-1; the first frame (and any frame after an unsolved one)
-    starts from the paper's all-zero hand state with the palm pose fitted to the six palm keypoints, and then
-    takes an L step before the first G step (G on an all-zero model of a flexed hand would fit fingers as palm).
-    The iteration stops when one G+L round lowers e by at most ``tolerance`` times its value, or after
-    ``max_iterations`` rounds.
+    theorem). The start, the L-first rule, the stopping threshold (a round lowering e by less than
+    n (tolerance_mm)^2) and the restart from a fresh start are described in docs/solve.md.
     """
 
     slot, method = "solve", "alternate"
