@@ -13,8 +13,14 @@ $(BIN)/mvcap: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
+MEDIAPIPE := mediapipe==1.2.3
+
+# The tests run the MediaPipe detector on real video: the extra, mediapipe without its GUI-OpenCV dependency
+# (docs/detector.md), and the hand model built from the mediapipe 0.10.21 wheel (`mvcap models fetch`).
 $(VENV)/.test-extras: $(BIN)/mvcap
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,mediapipe]'
+	$(BIN)/python -m pip install --quiet --no-deps $(MEDIAPIPE)
+	$(BIN)/mvcap models fetch
 	touch $@
 
 demo: $(BIN)/mvcap

@@ -235,18 +235,23 @@ def _add_process(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "process",
         help="run the hand-capture pipeline over recorded sessions",
-        description="Run a pipeline (default pipelines/hand_multicam.yaml) over one or more sessions; each gets a "
-        "run folder with run.mcap, hand.csv, run.log and manifest.yaml.",
+        description="Run a pipeline over one or more sessions or ROS 2 bags; each gets a run folder with run.mcap, "
+        "hand.csv, run.log and manifest.yaml. Default pipeline: pipelines/hand_multicam.yaml for sessions with 2D "
+        "keypoints, pipelines/hand_video.yaml (MediaPipe hand detector) for sessions of images only.",
     )
     parser.add_argument("sessions", type=Path, nargs="+", help="session files (.mcap) or folders of them")
     parser.add_argument("-o", "--output", type=Path,
                         help="run folder (one session; default runs/<session-name>) or parent folder (several)")
-    parser.add_argument("--pipeline", type=Path, help="pipeline YAML (default pipelines/hand_multicam.yaml)")
+    parser.add_argument("--pipeline", type=Path, help="pipeline YAML (default: by the session's content, above)")
     parser.add_argument("--calib", type=Path, help="calibration YAML overriding the sessions'")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                         help="override a stage parameter (repeatable), e.g. --set ik.max_nfev=50")
     parser.add_argument("-j", "--jobs", type=int, default=1, help="sessions processed in parallel (default 1)")
     parser.add_argument("--force", action="store_true", help="re-run sessions whose run is up to date")
+    parser.add_argument("--hand", choices=("right", "left"),
+                        help="hand detector: the subject's hand to track (= --set keypoints2d.hand=...)")
+    parser.add_argument("--camera-topic", action="append", default=[], metavar="CAM=TOPIC",
+                        help="ROS 2 bag input: the image topic of a camera (repeatable; default: docs/ros2.md rule)")
     parser.set_defaults(handler=_run_process)
 
 
@@ -263,34 +268,53 @@ def _session_files(paths: Sequence[Path]) -> list[Path]:
     return files
 
 
-def _process_one(session: Path, run_dir: Path | None, pipeline, calib_path: Path | None, force: bool,
-                 show_progress: bool):
+def _process_one(session: Path, run_dir: Path | None, args: argparse.Namespace, show_progress: bool):
     from mvcap.pipeline import RunSummary, default_run_dir, process_session
 
     try:
-        return process_session(session, run_dir, pipeline, _load_calib(calib_path), force, show_progress)
+        return process_session(session, run_dir, _pipeline_for(session, args), _load_calib(args.calib), args.force,
+                               show_progress, camera_topics=_camera_topics(args))
     except MvcapError as exc:
         return RunSummary(str(session), run_dir or default_run_dir(session), error=str(exc))
 
 
-def _run_process(args: argparse.Namespace) -> int:
-    from mvcap.pipeline import DEFAULT_PIPELINE, load_pipeline, with_overrides
+def _camera_topics(args: argparse.Namespace) -> dict[str, str] | None:
+    from mvcap.ros2 import parse_camera_topics
 
-    pipeline = with_overrides(load_pipeline(args.pipeline or DEFAULT_PIPELINE), args.overrides)
+    return parse_camera_topics(args.camera_topic) or None
+
+
+def _pipeline_for(session: Path, args: argparse.Namespace):
+    """The --pipeline, or the default for the session's content, with --hand and the --set overrides."""
+    from mvcap.pipeline import DEFAULT_PIPELINE, VIDEO_PIPELINE, default_pipeline_path, load_pipeline, with_overrides
+    from mvcap.ros2 import is_ros2_bag
+    from mvcap.session import Session
+
+    path = args.pipeline
+    if path is None:
+        path = VIDEO_PIPELINE if is_ros2_bag(session) else default_pipeline_path(Session.open(session))
+        if path != DEFAULT_PIPELINE:
+            log.info("%s: no 2D keypoints, only images: pipeline %s (hand detector)", session, path.name)
+    overrides = list(args.overrides) + ([f"keypoints2d.hand={args.hand}"] if args.hand else [])
+    return with_overrides(load_pipeline(path), overrides)
+
+
+def _run_process(args: argparse.Namespace) -> int:
     sessions = _session_files(args.sessions)
     if args.jobs < 1:
         raise MvcapError(f"-j/--jobs must be at least 1, got {args.jobs}")
     if len(sessions) == 1:
         from mvcap.pipeline import process_session
 
-        summary = process_session(sessions[0], args.output, pipeline, _load_calib(args.calib), args.force)
+        summary = process_session(sessions[0], args.output, _pipeline_for(sessions[0], args), _load_calib(args.calib),
+                                  args.force, camera_topics=_camera_topics(args))
         print(summary)
         return 130 if summary.interrupted else 0
     names = [s.stem for s in sessions]
     if len(set(names)) != len(names):
         raise MvcapError("several sessions share a file name; their run folders would collide")
     parent = args.output or Path("runs")
-    jobs = [(s, parent / s.stem, pipeline, args.calib, args.force, False) for s in sessions]
+    jobs = [(s, parent / s.stem, args, False) for s in sessions]
     started = time.perf_counter()
     if args.jobs == 1:
         summaries = [_process_one(*job) for job in jobs]
@@ -320,6 +344,126 @@ def _summary_table(summaries: Sequence, wall_s: float) -> str:
     failed = sum(1 for s in summaries if s.error)
     lines.append(f"{len(summaries)} sessions, {failed} failed, {wall_s:.1f} s")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# mvcap import
+
+
+def _add_import(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("import", help="turn videos, ROS 2 bags or foreign calibrations into mvcap files",
+                                   description="Import recordings and calibrations (docs/import.md, docs/ros2.md).")
+    kinds = parser.add_subparsers(dest="kind", metavar="KIND", required=True)
+
+    videos = kinds.add_parser("videos", help="one video per camera -> a session MCAP of JPEG images",
+                              description="Import one video per camera (name = camera, e.g. cam0.mp4 or "
+                              "cam0_test.mp4) into a session with the calibration; frames are streamed.")
+    videos.add_argument("inputs", type=Path, nargs="+", help="video files or a folder of them")
+    videos.add_argument("--calib", type=Path, nargs="+", required=True,
+                        help="calibration: mvcap rig.yaml or foreign files (see `mvcap import calib`)")
+    videos.add_argument("-o", "--output", type=Path, required=True, help="session file to write (.mcap)")
+    videos.add_argument("--fps", type=float, help="frame i at i/fps (default: the container's timestamps, or "
+                        "<video>.timestamps.csv files beside the videos)")
+    videos.add_argument("--quality", type=int, default=90, help="JPEG quality of the re-encoded images (90)")
+    videos.add_argument("--passthrough", action="store_true", help="store MJPEG frames as they are")
+    videos.add_argument("--max-frames", type=int, help="import at most this many frames per camera")
+    _add_calib_options(videos, "--calib-format")
+    videos.set_defaults(handler=_run_import_videos)
+
+    calib = kinds.add_parser("calib", help="a foreign calibration -> mvcap rig.yaml",
+                             description="Read anipose/FreeMoCap/Pose2Sim TOML, OpenCV FileStorage YAML/XML or the "
+                             "handpose3d text format and write an mvcap calibration YAML.")
+    calib.add_argument("files", type=Path, nargs="+", help="calibration file(s) or folder")
+    calib.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write")
+    _add_calib_options(calib, "--format")
+    calib.set_defaults(handler=_run_import_calib)
+
+    bag = kinds.add_parser("ros2", help="a ROS 2 bag (MCAP storage) -> a session MCAP",
+                           description="Convert a ROS 2 bag's CompressedImage/Image topics (and CameraInfo) into a "
+                           "session; `mvcap process` also reads bags directly.")
+    bag.add_argument("bag", type=Path, help="the bag (.mcap file or rosbag2 folder)")
+    bag.add_argument("-o", "--output", type=Path, required=True, help="session file to write (.mcap)")
+    bag.add_argument("--calib", type=Path, help="rig YAML (needed for the extrinsics of several cameras)")
+    bag.add_argument("--camera-topic", action="append", default=[], metavar="CAM=TOPIC", help="image topic of a camera")
+    bag.add_argument("--camera-info-topic", action="append", default=[], metavar="CAM=TOPIC",
+                     help="CameraInfo topic of a camera")
+    bag.add_argument("--ros-time", choices=("header", "log"), default="header",
+                     help="image time: the message header stamp (default) or the bag's log time")
+    bag.set_defaults(handler=_run_import_ros2)
+
+
+def _add_calib_options(parser: argparse.ArgumentParser, format_flag: str) -> None:
+    parser.add_argument(format_flag, dest="calib_format",
+                        choices=("anipose", "freemocap", "pose2sim", "opencv", "easymocap", "handpose3d", "mvcap"),
+                        help="calibration format (default: detected from the files)")
+    parser.add_argument("--unit", help="metres per translation unit of the file (e.g. 0.001 or mm); required when "
+                        "the format does not fix it")
+    parser.add_argument("--image-size", help="WxH, for formats that do not store it (default: the video's)")
+
+
+def _foreign_calibration(paths: Sequence[Path], args: argparse.Namespace):
+    from mvcap.calib_import import ForeignCalibration, parse_image_size, parse_unit
+
+    return ForeignCalibration(tuple(paths), fmt=args.calib_format,
+                              unit=None if args.unit is None else parse_unit(args.unit),
+                              image_size=None if args.image_size is None else parse_image_size(args.image_size))
+
+
+def _run_import_videos(args: argparse.Namespace) -> int:
+    from mvcap.progress import log_to_file
+    from mvcap.video_import import import_videos
+
+    with log_to_file(_log_path_beside(args.output)):
+        summary = import_videos(args.inputs, _foreign_calibration(args.calib, args), args.output, fps=args.fps,
+                                quality=args.quality, passthrough=args.passthrough, max_frames=args.max_frames,
+                                metadata={"command": " ".join(sys.argv)})
+    log.debug("%s", summary.describe())  # import_videos logs the summary itself
+    return 0
+
+
+def _run_import_calib(args: argparse.Namespace) -> int:
+    from mvcap.camera import save_rig
+
+    rig = _foreign_calibration(args.files, args).to_rig()
+    save_rig(rig, args.output)
+    print(f"{args.output}: {len(rig)} cameras ({', '.join(rig.names)})")
+    return 0
+
+
+def _run_import_ros2(args: argparse.Namespace) -> int:
+    from mvcap.progress import log_to_file
+    from mvcap.ros2 import convert_ros2_bag, parse_camera_topics
+
+    with log_to_file(_log_path_beside(args.output)):
+        summary = convert_ros2_bag(
+            args.bag, args.output, parse_camera_topics(args.camera_topic) or None, rig=_load_calib(args.calib),
+            camera_info_topics=parse_camera_topics(args.camera_info_topic, "--camera-info-topic") or None,
+            time_source=args.ros_time, metadata={"command": " ".join(sys.argv)})
+    print(summary)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# mvcap models
+
+
+def _add_models(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("models", help="fetch the models of optional stages (the MediaPipe hand model)")
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    fetch = actions.add_parser("fetch", help="build hand_landmarker.task from the mediapipe 0.10.21 wheel",
+                               description="Download the mediapipe==0.10.21 wheel from the package registry (pip), "
+                               "check its two hand networks' SHA-256 and write hand_landmarker.task into the model "
+                               "folder ($MVCAP_MODEL_DIR, default ~/.cache/mvcap/models). Idempotent.")
+    fetch.add_argument("--dir", type=Path, help="model folder (default $MVCAP_MODEL_DIR or ~/.cache/mvcap/models)")
+    fetch.add_argument("--wheel", type=Path, help="use this downloaded mediapipe-0.10.21 wheel instead of pip")
+    fetch.set_defaults(handler=_run_models_fetch)
+
+
+def _run_models_fetch(args: argparse.Namespace) -> int:
+    from mvcap.models import fetch_hand_model
+
+    print(fetch_hand_model(args.dir, wheel=args.wheel))
+    return 0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -388,7 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only on stderr")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_calibrate, _add_process, _add_replay, _add_diff, _add_simulate, _add_simulate_boards, _add_info):
+    for add in (_add_calibrate, _add_process, _add_replay, _add_diff, _add_import, _add_models, _add_simulate,
+                _add_simulate_boards, _add_info):
         add(subparsers)
     return parser
 

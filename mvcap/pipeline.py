@@ -42,7 +42,7 @@ from mvcap.errors import MvcapError
 from mvcap.files import read_yaml
 from mvcap.mcap_io import McapWriter
 from mvcap.progress import log_to_file, progress
-from mvcap.session import Session, SessionError, keypoints_topic
+from mvcap.session import Session, SessionError, image_topic, keypoints_topic
 from mvcap.stages import (
     DETECTIONS,
     ITERATIONS,
@@ -63,6 +63,7 @@ from mvcap.topics import Batch, TopicSpec
 
 __all__ = [
     "DEFAULT_PIPELINE",
+    "VIDEO_PIPELINE",
     "Pipeline",
     "PipelineError",
     "RunSummary",
@@ -79,6 +80,7 @@ log = logging.getLogger("mvcap.pipeline")
 
 PIPELINES_DIR = Path(__file__).resolve().parent.parent / "pipelines"
 DEFAULT_PIPELINE = PIPELINES_DIR / "hand_multicam.yaml"
+VIDEO_PIPELINE = PIPELINES_DIR / "hand_video.yaml"
 BATCH_FRAMES = 64
 
 
@@ -286,10 +288,11 @@ def run_is_up_to_date(run_dir: Path, input_hash: str, pipeline: Pipeline) -> boo
             and document.get("mvcap_version") == __version__ and not document.get("interrupted"))
 
 
-def _session_batches(session: Session, tolerance_ms: float | None, batch_frames: int) -> Iterator[Batch]:
+def _session_batches(session: Session, tolerance_ms: float | None, batch_frames: int, source: str
+                     ) -> Iterator[Batch]:
     tolerance = None if tolerance_ms is None else round(tolerance_ms * 1e6)
     frames = []
-    for frame in session.iter_frames(tolerance):
+    for frame in session.iter_frames(tolerance, source):
         frames.append(frame)
         if len(frames) == batch_frames:
             yield _stack_frames(frames)
@@ -307,7 +310,7 @@ def _stack_frames(frames: list) -> Batch:
         "present": np.stack([f.present for f in frames]),
         "camera_times_ns": np.stack([f.camera_times_ns for f in frames]),
         "source_frames": np.stack([f.source_frames for f in frames]),
-    }
+    } | ({} if frames[0].images is None else {"images": np.array([f.images for f in frames], dtype=object)})
 
 
 class _Interrupt:
@@ -478,13 +481,29 @@ class _TruthMatcher:
         return out
 
 
-def check_session(session: Session) -> Rig:
+def frame_source(pipeline: Pipeline) -> str:
+    """"images" when the pipeline's 2D keypoints come from a detector reading images, else "keypoints"."""
+    config = pipeline.stage("keypoints2d")
+    return "images" if STAGE_CLASSES[(config.slot, config.method)].reads_images else "keypoints"
+
+
+def default_pipeline_path(session: Session) -> Path:
+    """The pipeline for a session when none is given: a session of images only runs the hand detector."""
+    return VIDEO_PIPELINE if session.has_images and not session.has_keypoints else DEFAULT_PIPELINE
+
+
+def check_session(session: Session, pipeline: Pipeline) -> Rig:
     """The rig to use, or one clear error for sessions that cannot be processed."""
     if session.rig is None:
         raise SessionError(f"{session.path}: no calibration in the session; pass --calib CALIB.yaml")
+    images = frame_source(pipeline) == "images"
     for camera in session.cameras:
-        if session.message_count(keypoints_topic(camera)) == 0:
-            raise SessionError(f"{session.path}: camera {camera!r} has no keypoints ({keypoints_topic(camera)})")
+        topic = image_topic(camera) if images else keypoints_topic(camera)
+        if session.message_count(topic) == 0:
+            what = "images" if images else "2D keypoints"
+            hint = "" if images or session.has_keypoints or not session.has_images else (
+                f" (it has images: run the hand detector with --pipeline pipelines/{VIDEO_PIPELINE.name})")
+            raise SessionError(f"{session.path}: camera {camera!r} has no {what} ({topic}){hint}")
     return session.rig
 
 
@@ -495,29 +514,60 @@ def process_session(
     calib: Rig | None = None,
     force: bool = False,
     show_progress: bool = True,
+    camera_topics: Mapping[str, str] | None = None,
 ) -> RunSummary:
-    """Run a pipeline over one session and write its run folder.
+    """Run a pipeline over one session (or ROS 2 bag) and write its run folder.
 
     Parameters
     ----------
     session_path : path
-        The recorded session (.mcap).
+        The recorded session (.mcap), or a ROS 2 bag recorded with the MCAP storage plugin (its images are
+        streamed into a temporary session first, see :func:`mvcap.ros2.convert_ros2_bag`).
     run_dir : path, optional
         Output folder (default ``runs/<session-name>``), written atomically.
     pipeline : Pipeline, optional
-        Default: ``pipelines/hand_multicam.yaml``.
+        Default: ``pipelines/hand_multicam.yaml``, or ``pipelines/hand_video.yaml`` (the hand detector) for a
+        session of images without 2D keypoints.
     calib : Rig, optional
-        Calibration overriding the session's.
+        Calibration overriding the session's (for a bag: the rig giving the extrinsics).
     force : bool
         Re-run even when the folder holds an up-to-date run of the same input, pipeline and version.
+    camera_topics : mapping of str to str, optional
+        For a ROS 2 bag: camera name -> image topic (default: the rule of docs/ros2.md).
     """
+    from mvcap.ros2 import convert_ros2_bag, is_ros2_bag
+
     session_path = Path(session_path)
-    pipeline = pipeline or load_pipeline()
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(session_path)
+    input_hash = file_sha256(session_path) if session_path.is_file() else _folder_sha256(session_path)
+    if not is_ros2_bag(session_path):
+        return _process(session_path, session_path, input_hash, run_dir, pipeline, calib, force)
+    if not force and pipeline is not None and run_is_up_to_date(run_dir, input_hash, pipeline):
+        return RunSummary(str(session_path), run_dir, skipped=True)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    converted = run_dir.parent / f".{run_dir.name}.bag-{os.getpid()}.mcap"
+    try:
+        log.info("%s: ROS 2 bag: streaming its images into a temporary session", session_path)
+        convert_ros2_bag(session_path, converted, camera_topics, rig=calib)
+        return _process(converted, session_path, input_hash, run_dir, pipeline or load_pipeline(VIDEO_PIPELINE),
+                        None, True)
+    finally:
+        converted.unlink(missing_ok=True)
+
+
+def _folder_sha256(folder: Path) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        digest.update(path.relative_to(folder).as_posix().encode() + b"\0" + file_sha256(path).encode())
+    return digest.hexdigest()
+
+
+def _process(session_path: Path, label: Path, input_hash: str, run_dir: Path, pipeline: Pipeline | None,
+             calib: Rig | None, force: bool) -> RunSummary:
     session = Session.open(session_path, calib=calib)
-    rig = check_session(session)
-    input_hash = file_sha256(session_path)
-    summary = RunSummary(str(session_path), run_dir)
+    pipeline = pipeline or load_pipeline(default_pipeline_path(session))
+    rig = check_session(session, pipeline)
+    summary = RunSummary(str(label), run_dir)
     if not force and run_is_up_to_date(run_dir, input_hash, pipeline):
         summary.skipped = True
         return summary
@@ -526,7 +576,9 @@ def process_session(
         with log_to_file(temporary / "run.log"):
             context = StageContext(rig=rig, seed=pipeline.seed, run_dir=temporary, truth_available=session.has_truth)
             stages = build_stages(pipeline, context)
-            execute(session_input(session, pipeline, input_hash), rig, pipeline, stages, context, summary)
+            source = session_input(session, pipeline, input_hash)
+            source.label = str(label)
+            execute(source, rig, pipeline, stages, context, summary)
         replace_dir(temporary, run_dir)
     except BaseException:
         shutil.rmtree(temporary, ignore_errors=True)
@@ -573,16 +625,18 @@ class RunInput:
 
 def session_input(session: Session, pipeline: Pipeline, input_hash: str) -> RunInput:
     tolerance_ms = next((s.params.get("tolerance_ms") for s in pipeline.stages if s.slot == "sync"), None)
+    source = frame_source(pipeline)
     image_and_truth = [c.topic for c in session.channels()
                        if c.topic.startswith("/truth/") or c.topic.endswith("/image")]
     return RunInput(
         label=str(session.path),
         input_sha256=input_hash,
-        batches=lambda: ({SESSION: b} for b in _session_batches(session, tolerance_ms, BATCH_FRAMES)),
+        batches=lambda: ({SESSION: b} for b in _session_batches(session, tolerance_ms, BATCH_FRAMES, source)),
         passthrough=lambda: session.reader.iter_raw(image_and_truth),
         truth=session.iter_truth if session.has_truth else None,
         tolerance_ns=session.default_tolerance_ns(),
-        n_frames_hint=session.message_count(keypoints_topic(session.cameras[0])),
+        n_frames_hint=session.message_count((image_topic if source == "images" else keypoints_topic)(
+            session.cameras[0])),
         start_ns=next(iter(session.reader.time_range() or (0, 0))),
         metadata={f"session/{name}": record for name, record in session.metadata.items()},
     )

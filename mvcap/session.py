@@ -330,7 +330,11 @@ class MultiViewFrame:
     camera_times_ns : array of int64, shape (C,)
         Capture time per camera, -1 where absent.
     source_frames : array of int64, shape (C,)
-        The ``frame`` field of each camera's message, -1 where absent.
+        The ``frame`` field of each camera's message (-1 where absent); for frames grouped from images,
+        the image's index in its camera's stream.
+    images : tuple of (bytes, str) or None, length C, or None
+        For frames grouped from images (:meth:`Session.iter_frames` with ``source="images"``): each
+        camera's encoded image and its format ("jpeg" or "png"), None where absent; None otherwise.
     """
 
     index: int
@@ -341,6 +345,7 @@ class MultiViewFrame:
     present: np.ndarray
     camera_times_ns: np.ndarray
     source_frames: np.ndarray
+    images: tuple[tuple[bytes, str] | None, ...] | None = None
 
     @property
     def complete(self) -> bool:
@@ -800,6 +805,8 @@ class Session:
         self.cameras: list[str] = [name for name in tf_order if name in names] + sorted(names - set(tf_order))
         self._records = {name: records.get(name, _CameraRecord()) for name in self.cameras}
         self.has_truth = any(topic.startswith("/truth/") for topic in self._topics)
+        self.has_keypoints = any(keypoints_topic(name) in self._topics for name in self.cameras)
+        self.has_images = any(image_topic(name) in self._topics for name in self.cameras)
         self.calibration_source: str | None
         if calib is not None:
             self.rig: Rig | None = self._override(calib)
@@ -975,6 +982,8 @@ class Session:
     def frame_period_ns(self) -> int:
         """The frame period from the intervals between consecutive keypoint messages of each camera, ns.
 
+        A session without keypoints (images only, before detection) uses its images instead.
+
         The median of all cameras' intervals (robust to dropped frames and late starts), refined by
         the mean of the intervals within half a median of it: within a run of consecutive frames the
         capture-time jitter telescopes, so the mean is accurate to ``2 * jitter * runs / intervals``
@@ -986,7 +995,8 @@ class Session:
             No camera has two keypoint messages.
         """
         if self._frame_period_ns is None:
-            topics = [keypoints_topic(name) for name in self.cameras if keypoints_topic(name) in self._topics]
+            topic_of = keypoints_topic if self.has_keypoints else image_topic
+            topics = [topic_of(name) for name in self.cameras if topic_of(name) in self._topics]
             try:
                 times = self.reader.log_times(topics) if topics else {}
             except McapFormatError as exc:
@@ -994,7 +1004,7 @@ class Session:
             intervals = np.concatenate([np.diff(t) for t in times.values()] + [np.zeros(0, np.int64)])
             if intervals.size == 0:
                 raise SessionError(
-                    f"{self.path}: cannot tell the frame period: no camera has two keypoint messages"
+                    f"{self.path}: cannot tell the frame period: no camera has two keypoint or image messages"
                 )
             median = float(np.median(intervals))
             regular = intervals[np.abs(intervals - median) <= 0.5 * median]
@@ -1008,18 +1018,26 @@ class Session:
         except SessionError:
             return 0
 
-    def iter_frames(self, tolerance_ns: int | None = None) -> Iterator[MultiViewFrame]:
-        """Stream multi-view frames: keypoint messages grouped by capture time (see :func:`iter_groups`).
+    def iter_frames(self, tolerance_ns: int | None = None, source: str = "keypoints") -> Iterator[MultiViewFrame]:
+        """Stream multi-view frames: per-camera messages grouped by capture time (see :func:`iter_groups`).
 
         Parameters
         ----------
         tolerance_ns : int, optional
             Grouping window after each frame's first message; default half a frame period.
+        source : {"keypoints", "images"}
+            Group the ``/<cam>/keypoints2d`` messages (points and scores filled in), or the
+            ``/<cam>/image`` messages (``images`` filled in, points and scores NaN: a detector stage
+            finds the keypoints).
         """
+        if source not in ("keypoints", "images"):
+            raise ValueError(f"source must be 'keypoints' or 'images', got {source!r}")
         tolerance = self.default_tolerance_ns() if tolerance_ns is None else int(tolerance_ns)
-        camera_index = {keypoints_topic(name): c for c, name in enumerate(self.cameras)}
+        topic_of = keypoints_topic if source == "keypoints" else image_topic
+        camera_index = {topic_of(name): c for c, name in enumerate(self.cameras)}
         n_cameras = len(self.cameras)
         cameras = tuple(self.cameras)
+        image_counts = [0] * n_cameras
 
         def events() -> Iterator[tuple[int, int, Any]]:
             for topic, time, message in self._messages(camera_index):
@@ -1030,15 +1048,21 @@ class Session:
             scores = np.full((n_cameras, N_KEYPOINTS), np.nan)
             camera_times = np.full(n_cameras, -1, dtype=np.int64)
             source_frames = np.full(n_cameras, -1, dtype=np.int64)
+            images: list[tuple[bytes, str] | None] = [None] * n_cameras
             for c, entry in enumerate(group):
                 if entry is None:
                     continue
                 time, (topic, message) = entry
+                camera_times[c] = time
+                if source == "images":
+                    images[c] = (bytes(message.data), message.format)
+                    source_frames[c] = image_counts[c]
+                    image_counts[c] += 1
+                    continue
                 where = f"{self.path}: {topic} at log time {time}"
                 source_frames[c] = _frame_number(message, where)
                 points[c] = _numbers(message.get("points"), (N_KEYPOINTS, 2), where, "points")
                 scores[c] = _numbers(message.get("scores"), (N_KEYPOINTS,), where, "scores")
-                camera_times[c] = time
             present = camera_times >= 0
             yield MultiViewFrame(
                 index=index,
@@ -1049,6 +1073,7 @@ class Session:
                 present=present,
                 camera_times_ns=camera_times,
                 source_frames=source_frames,
+                images=tuple(images) if source == "images" else None,
             )
 
     def iter_truth(self) -> Iterator[TruthFrame]:

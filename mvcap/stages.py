@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import io
 import logging
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mvcap.camera import Rig
+from mvcap.errors import MvcapError
 from mvcap.hand import (
     FINGER_KEYPOINTS,
     JOINT_NAMES,
@@ -180,6 +182,7 @@ class Stage:
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[TopicSpec, ...]] = ()
     session_wide: ClassVar[bool] = False  # needs every frame's input before its output (a first pass)
+    reads_images: ClassVar[bool] = False  # takes the session's images (frames grouped from /<cam>/image)
 
     def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
         self.params = check_params(type(self), params)
@@ -266,6 +269,99 @@ class RecordedKeypointsStage(Stage):
             points[low] = np.nan
             scores[low] = np.nan
         return {DETECTIONS.topic: _frame_header(frames) | {"points": points, "scores": scores}}
+
+
+class MediapipeKeypointsStage(Stage):
+    """2D keypoints found in the session's images by MediaPipe's hand landmarker (:mod:`mvcap.detector`).
+
+    One detector per camera, in MediaPipe's VIDEO mode (it tracks the hand between frames). Of the hands
+    found in an image, the tracked one (``hand``) is chosen by :func:`mvcap.detector.select_hand`: by its
+    distance to the prediction from the previous frame (its triangulated keypoints projected into this camera,
+    the paper's "prediction from t-1") while that is at most ``lost_after`` frames old, else by handedness.
+    Images are decoded one frame at a time. A pipeline with a first pass (the median hand model) would run
+    the detector twice, so the detections are kept per frame (float32: about 1 kB per frame and camera).
+    """
+
+    slot, method = "keypoints2d", "mediapipe"
+    defaults: ClassVar[dict[str, Any]] = {
+        "hand": "right", "num_hands": 2, "min_detection_confidence": 0.5, "min_presence_confidence": 0.5,
+        "min_tracking_confidence": 0.5, "max_distance_px": 80.0, "lost_after": 5, "model": None,
+    }
+    reads = (SESSION,)
+    writes = (DETECTIONS,)
+    reads_images = True
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
+        super().__init__(params, context)
+        if self.params["hand"] not in ("right", "left"):
+            raise ParameterError(f"keypoints2d (mediapipe): hand must be right or left, got {self.params['hand']!r}")
+        self._detectors: list[Any] | None = None
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._last_points: np.ndarray | None = None  # triangulated keypoints of the last frame with any, (21, 3)
+        self._age = 0
+        self._projections = extrinsic_matrices(context.rig)
+        self.detection_seconds = 0.0
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        frames = inputs[SESSION]
+        n = len(frames["frame"])
+        points = np.full((n, len(self.context.cameras), 21, 2), np.nan)
+        scores = np.full((n, len(self.context.cameras), 21), np.nan)
+        for i, frame in enumerate(frames["frame"].tolist()):
+            if frame not in self._cache:
+                self._cache[frame] = self._detect(frames["images"][i], frames["camera_times_ns"][i])
+            cached_points, cached_scores = self._cache[frame]
+            points[i], scores[i] = cached_points, cached_scores
+        return {DETECTIONS.topic: _frame_header(frames) | {"points": points, "scores": scores}}
+
+    def _detect(self, images: Any, times_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        from mvcap.detector import HandDetector, select_hand
+
+        cameras = self.context.rig.cameras
+        if self._detectors is None:
+            options = {key: self.params[key] for key in ("num_hands", "min_detection_confidence",
+                                                         "min_presence_confidence", "min_tracking_confidence")}
+            self._detectors = [HandDetector(self.params["model"], mode="video", **options) for _ in cameras]
+        points = np.full((len(cameras), 21, 2), np.nan, dtype=np.float32)
+        scores = np.full((len(cameras), 21), np.nan, dtype=np.float32)
+        predicted = self._last_points if self._age <= self.params["lost_after"] else None
+        for c, (camera, detector) in enumerate(zip(cameras, self._detectors, strict=True)):
+            if images[c] is None:
+                continue
+            data, _ = images[c]
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            if image is None:
+                raise MvcapError(f"/{camera.name}/image at {int(times_ns[c])} ns: the image cannot be decoded")
+            begin = time.perf_counter()
+            detections = detector.detect(image, int(times_ns[c]) // 1_000_000)
+            self.detection_seconds += time.perf_counter() - begin
+            projected = None if predicted is None else camera.project(predicted)
+            choice = select_hand(detections, self.params["hand"], projected, self.params["max_distance_px"])
+            if choice is not None:
+                points[c], scores[c] = detections.points[choice], detections.scores[choice]
+        self._update_prediction(points)
+        return points, scores
+
+    def _update_prediction(self, points: np.ndarray) -> None:
+        normalized = np.stack([camera.undistort_points(points[c].astype(np.float64))
+                               for c, camera in enumerate(self.context.rig.cameras)], axis=1)  # (21, C, 2)
+        triangulated = triangulate_dlt(self._projections, normalized)
+        if np.count_nonzero(np.isfinite(triangulated[:, 0])) >= 6:
+            self._last_points, self._age = triangulated, 1
+        else:
+            self._age += 1
+
+    def finish(self) -> None:
+        for detector in self._detectors or []:
+            detector.close()
+
+    def summary(self) -> dict[str, Any]:
+        images = sum(int(np.any(np.isfinite(p[:, :, 0]), axis=1).size) for p, _ in self._cache.values())
+        found = sum(int(np.count_nonzero(np.isfinite(p[:, 0, 0]))) for p, _ in self._cache.values())
+        return {"frames": len(self._cache), "hand found (camera images)": f"{found}/{images}",
+                "detection images/s": round(images / self.detection_seconds, 1) if self.detection_seconds else None}
 
 
 class UndistortStage(Stage):
@@ -921,9 +1017,9 @@ def reprojection_rms(rig: Rig, keypoints: np.ndarray, detections: np.ndarray) ->
 STAGE_CLASSES: dict[tuple[str, str], type[Stage]] = {
     (cls.slot, cls.method): cls
     for cls in (
-        SyncStage, RecordedKeypointsStage, UndistortStage, DltTriangulateStage, RobustTriangulateStage,
-        MedianHandModelStage, DefaultHandModelStage, LsPoseStage, LmsPoseStage, LmIkStage, GaIkStage, GaLmIkStage,
-        AlternatingSolveStage, CsvExportStage,
+        SyncStage, RecordedKeypointsStage, MediapipeKeypointsStage, UndistortStage, DltTriangulateStage,
+        RobustTriangulateStage, MedianHandModelStage, DefaultHandModelStage, LsPoseStage, LmsPoseStage, LmIkStage,
+        GaIkStage, GaLmIkStage, AlternatingSolveStage, CsvExportStage,
     )
 }
 SLOTS: tuple[str, ...] = ("sync", "keypoints2d", "undistort", "triangulate", "hand_model", "pose", "ik", "solve",

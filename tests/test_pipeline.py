@@ -305,7 +305,7 @@ def test_bad_inputs(tmp_path: Path, session: Path):
                           "640x360")
     silent = tmp_path / "silent.mcap"
     write_session(silent, rig, rig.names, rig.names[:3])
-    assert_one_line_error(cli("process", str(silent), "-o", str(tmp_path / "r4")), "cam3", "no keypoints")
+    assert_one_line_error(cli("process", str(silent), "-o", str(tmp_path / "r4")), "cam3", "no 2D keypoints")
     assert_one_line_error(cli("process", str(session), "--set", "ik.speed=3", "-o", str(tmp_path / "r5")),
                           "no parameter speed")
     bad_pipeline = tmp_path / "bad.yaml"

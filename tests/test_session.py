@@ -227,10 +227,13 @@ def test_images_truth_detection_truth_and_metadata(tmp_path: Path) -> None:
     np.testing.assert_array_equal(detection_truth[1].points, projections)
     np.testing.assert_array_equal(detection_truth[1].outlier, outlier)
     np.testing.assert_array_equal(detection_truth[1].occluded, occluded)
-    # No keypoint messages: no frames, and the period is unknown.
+    # No keypoint messages: no keypoint frames; the period comes from the images, which group into frames.
     assert list(session.iter_frames()) == []
-    with pytest.raises(SessionError, match="frame period"):
-        session.frame_period_ns()
+    assert session.frame_period_ns() == PERIOD_NS
+    image_frames = list(session.iter_frames(source="images"))
+    assert len(image_frames) == 3 and image_frames[1].images[session.cameras.index("front")][1] == "jpeg"
+    assert [f.timestamp_ns for f in image_frames] == [START_NS + i * PERIOD_NS for i in range(3)]
+    assert np.all(np.isnan(image_frames[0].points)) and image_frames[2].source_frames.max() == 2
 
 
 def test_identical_writes_are_byte_identical(tmp_path: Path) -> None:
