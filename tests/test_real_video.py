@@ -146,8 +146,9 @@ def test_the_same_frames_as_a_ros2_bag(real_run, tmp_path):
 
 def test_missing_model_is_one_clear_line(real_run, tmp_path):
     session, _ = real_run
+    environment = {**os.environ, "MVCAP_MODEL_DIR": str(tmp_path / "none")}
     result = subprocess.run([sys.executable, "-m", "mvcap.cli", "process", str(session), "-o", str(tmp_path / "r")],
-                            capture_output=True, text=True, env={**os.environ, "MVCAP_MODEL_DIR": str(tmp_path / "none")})
+                            capture_output=True, text=True, env=environment)
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.startswith("mvcap: error")]
     assert len(lines) == 1 and "mvcap models fetch" in lines[0], result.stderr
