@@ -12,7 +12,7 @@ import yaml
 
 from mvcap.errors import MvcapError
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "read_yaml"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "read_text", "read_yaml"]
 
 
 @contextlib.contextmanager
@@ -53,18 +53,23 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def read_text(path: str | Path, what: str, error: type[MvcapError] = MvcapError) -> str:
+    """Read a UTF-8 text file, raising ``error`` with one line naming the file and ``what`` it should hold."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what} ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not a UTF-8 text file") from exc
+
+
 def read_yaml(path: str | Path, what: str, error: type[MvcapError] = MvcapError) -> object:
     """Read a YAML file safely (``yaml.safe_load``), raising ``error`` with one line naming the file.
 
     ``what`` names the content for the message, e.g. ``"calibration"``.
     """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise error(f"{path}: cannot read {what} ({exc.strerror or exc})") from exc
-    except UnicodeDecodeError as exc:
-        raise error(f"{path}: not a UTF-8 text file") from exc
+    text = read_text(path, what, error)
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -45,6 +45,7 @@ from mvcap.camera import CalibrationError, Camera, Rig
 from mvcap.errors import MvcapError
 from mvcap.mcap_io import ChannelInfo, McapFormatError, McapReader
 from mvcap.progress import progress
+from mvcap.session import frame_period_from_intervals
 
 __all__ = [
     "CAMERA_INFO_SCHEMA",
@@ -396,13 +397,6 @@ def _field(message: Any, *names: str) -> Any:
         if value is not None:
             return value
     return None
-
-
-def _frame_period(intervals: np.ndarray) -> int:
-    """Median interval refined by the mean of the intervals within half a median of it (as Session does)."""
-    median = float(np.median(intervals))
-    regular = intervals[np.abs(intervals - median) <= 0.5 * median]
-    return round(float(regular.mean()) if regular.size else median)
 
 
 @dataclass(frozen=True)
@@ -927,7 +921,7 @@ class Ros2Bag:
             )
             if intervals.size == 0:
                 raise Ros2BagError(f"{self.path}: cannot tell the frame period: no camera has two images")
-            self._frame_period_ns = _frame_period(intervals)
+            self._frame_period_ns = frame_period_from_intervals(intervals)
         return self._frame_period_ns
 
     def default_tolerance_ns(self) -> int:

@@ -692,6 +692,17 @@ def iter_groups(
         yield group
 
 
+def frame_period_from_intervals(intervals: np.ndarray) -> int:
+    """The frame period (ns) from the intervals between consecutive messages of each camera, shape (N,), N > 0.
+
+    The median (robust to dropped frames and late starts), refined by the mean of the intervals within
+    half a median of it (see :meth:`Session.frame_period_ns`).
+    """
+    median = float(np.median(intervals))
+    regular = intervals[np.abs(intervals - median) <= 0.5 * median]
+    return round(float(regular.mean()) if regular.size else median)
+
+
 def group_frames(times: Sequence[np.ndarray | Sequence[int]], tolerance_ns: int) -> np.ndarray:
     """Group per-camera capture times into multi-view frames (the rule of :func:`iter_groups`).
 
@@ -1006,9 +1017,7 @@ class Session:
                 raise SessionError(
                     f"{self.path}: cannot tell the frame period: no camera has two keypoint or image messages"
                 )
-            median = float(np.median(intervals))
-            regular = intervals[np.abs(intervals - median) <= 0.5 * median]
-            self._frame_period_ns = round(float(regular.mean()) if regular.size else median)
+            self._frame_period_ns = frame_period_from_intervals(intervals)
         return self._frame_period_ns
 
     def default_tolerance_ns(self) -> int:

@@ -32,6 +32,7 @@ import numpy as np
 from mvcap.calib_import import ForeignCalibration
 from mvcap.camera import Rig
 from mvcap.errors import MvcapError
+from mvcap.files import read_text
 from mvcap.progress import progress
 from mvcap.session import SessionWriter
 
@@ -171,12 +172,7 @@ def read_timestamps_csv(path: Path) -> np.ndarray:
         timestamps not increasing; the message names the file and line.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise VideoImportError(f"{path}: cannot read timestamps ({exc.strerror or exc})") from exc
-    except UnicodeDecodeError as exc:
-        raise VideoImportError(f"{path}: not a UTF-8 text file") from exc
+    text = read_text(path, "timestamps", VideoImportError)
     rows = [(number, row) for number, row in enumerate(csv.reader(text.splitlines()), start=1) if row]
     if not rows or tuple(cell.strip() for cell in rows[0][1]) != TIMESTAMPS_HEADER:
         raise VideoImportError(f"{path}: the first line must be the header {','.join(TIMESTAMPS_HEADER)}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -11,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.camera import Camera, Rig
+from mvcap.calib_import import import_calibration
+from mvcap.camera import Rig
 from mvcap.detector import (
     DEFAULT_MAX_DISTANCE_PX,
     Detections,
@@ -173,30 +173,9 @@ SNAPSHOT_RMS_PX = 10.0  # ~3 sigma/sqrt(2) with sigma = 4.7 px: no single frame 
 TRACKED_MEDIAN_RMS_PX = 7.0  # 1.5 x the 4.6 px measured on this stretch
 
 
-def _numbers(path: Path) -> list[float]:
-    return [float(token) for token in re.findall(r"-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?", path.read_text())]
-
-
 def _handpose3d_rig() -> Rig:
-    """The two cameras: ``cN.dat`` = K (9) + distortion (5), ``rot_trans_cN.dat`` = world->camera R (9), T (3).
-
-    T is in the author's calibration-board units (not stated); reprojection errors do not depend on the scale.
-    """
-    cameras = []
-    for index in (0, 1):
-        intrinsics = _numbers(DATA / "camera_parameters" / f"c{index}.dat")
-        extrinsics = _numbers(DATA / "camera_parameters" / f"rot_trans_c{index}.dat")[:12]
-        cameras.append(
-            Camera(
-                name=f"cam{index}",
-                image_size=(720, 720),
-                K=np.reshape(intrinsics[:9], (3, 3)),
-                dist=np.asarray(intrinsics[9:14]),
-                R=np.reshape(extrinsics[:9], (3, 3)),
-                t=np.asarray(extrinsics[9:12]),
-            )
-        )
-    return Rig(cameras)
+    """The two cameras of the recording; T is in the author's board units, which reprojection errors ignore."""
+    return import_calibration([DATA / "camera_parameters"], unit=1.0, image_size=(720, 720))
 
 
 def _read_frames(path: Path, wanted: set[int]) -> dict[int, np.ndarray]:
