@@ -110,10 +110,12 @@ class Pipeline:
     seed: int
     stages: tuple[StageConfig, ...]
     description: str = ""
+    camera_topics: Mapping[str, str] = field(default_factory=dict)  # ROS 2 bag input: camera -> image topic
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "description": self.description, "seed": self.seed,
-                "stages": [s.to_dict() for s in self.stages]}
+        document = {"name": self.name, "description": self.description, "seed": self.seed,
+                    "stages": [s.to_dict() for s in self.stages]}
+        return document | ({"camera_topics": dict(self.camera_topics)} if self.camera_topics else {})
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -133,7 +135,7 @@ class Pipeline:
 def pipeline_from_dict(document: object, source: str) -> Pipeline:
     if not isinstance(document, dict) or not isinstance(document.get("stages"), list):
         raise PipelineError(f"{source}: expected a mapping with a 'stages' list")
-    unknown = sorted(set(document) - {"name", "description", "seed", "stages"})
+    unknown = sorted(set(document) - {"name", "description", "seed", "stages", "camera_topics"})
     if unknown:
         raise PipelineError(f"{source}: unknown key {', '.join(unknown)}")
     seed = document.get("seed", 0)
@@ -162,8 +164,14 @@ def pipeline_from_dict(document: object, source: str) -> Pipeline:
         except ParameterError as exc:
             raise PipelineError(f"{source}: {exc}") from exc
         stages.append(StageConfig(slot, method, checked))
+    from mvcap.ros2 import parse_camera_topics
+
+    try:
+        camera_topics = parse_camera_topics(document.get("camera_topics") or {}, f"{source}: camera_topics")
+    except MvcapError as exc:
+        raise PipelineError(str(exc)) from exc
     pipeline = Pipeline(str(document.get("name", Path(source).stem)), seed, tuple(stages),
-                        str(document.get("description", "")))
+                        str(document.get("description", "")), camera_topics)
     validate(pipeline, source)
     return pipeline
 
@@ -533,7 +541,8 @@ def process_session(
     force : bool
         Re-run even when the folder holds an up-to-date run of the same input, pipeline and version.
     camera_topics : mapping of str to str, optional
-        For a ROS 2 bag: camera name -> image topic (default: the rule of docs/ros2.md).
+        For a ROS 2 bag: camera name -> image topic, over the pipeline's own ``camera_topics`` (default: the
+        rule of docs/ros2.md).
     """
     from mvcap.ros2 import convert_ros2_bag, is_ros2_bag
 
@@ -548,9 +557,10 @@ def process_session(
     converted = run_dir.parent / f".{run_dir.name}.bag-{os.getpid()}.mcap"
     try:
         log.info("%s: ROS 2 bag: streaming its images into a temporary session", session_path)
-        convert_ros2_bag(session_path, converted, camera_topics, rig=calib)
-        return _process(converted, session_path, input_hash, run_dir, pipeline or load_pipeline(VIDEO_PIPELINE),
-                        None, True)
+        pipeline = pipeline or load_pipeline(VIDEO_PIPELINE)
+        topics = dict(pipeline.camera_topics) | dict(camera_topics or {})
+        convert_ros2_bag(session_path, converted, topics or None, rig=calib)
+        return _process(converted, session_path, input_hash, run_dir, pipeline, None, True)
     finally:
         converted.unlink(missing_ok=True)
 

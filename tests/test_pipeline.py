@@ -80,6 +80,19 @@ def test_invalid_definitions(edit, message):
         pipeline_from_dict(document, "p.yaml")
 
 
+def test_camera_topics_for_ros2_bags():
+    document = yaml.safe_load((REPO / "pipelines" / "hand_video.yaml").read_text())
+    document["camera_topics"] = {"cam0": "/left/image_raw/compressed", "cam1": "/right/image_raw/compressed"}
+    pipeline = pipeline_from_dict(document, "video.yaml")
+    assert dict(pipeline.camera_topics) == document["camera_topics"]
+    assert dict(with_overrides(pipeline, ["seed=3"]).camera_topics) == document["camera_topics"]
+    assert pipeline.config_hash != pipeline_from_dict(yaml.safe_load((REPO / "pipelines" / "hand_video.yaml")
+                                                                     .read_text()), "video.yaml").config_hash
+    document["camera_topics"] = ["cam0"]
+    with pytest.raises(PipelineError, match="camera_topics"):
+        pipeline_from_dict(document, "video.yaml")
+
+
 def test_overrides():
     pipeline = with_overrides(load_pipeline(LS), ["ik.max_nfev=7", "solve.tolerance_mm=0.01", "seed=9"])
     assert pipeline.stage("ik").params["max_nfev"] == 7
