@@ -554,6 +554,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # small problems, where threads cost more than they give, and results then do not depend on the core count.
     for variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(variable, "1")
+    # OpenCV's and FFmpeg's own console chatter about a file we then report in one line (set before cv2 loads).
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     args = build_parser().parse_args(argv)
     _configure_console_logging(args.verbose, args.quiet)
     handler: Handler = args.handler
