@@ -92,6 +92,8 @@ def fit_rigid(
     observed = np.asarray(observed, dtype=np.float64)
     if model.ndim < 2 or model.shape[-1] != 3 or observed.ndim < 2 or observed.shape[-1] != 3:
         raise ValueError(f"point sets must have shape (..., N, 3), got {model.shape} and {observed.shape}")
+    if model.ndim == 2 and model.shape == observed.shape:
+        return _fit_rigid_one(model, observed, weights)
     try:
         shape = np.broadcast_shapes(model.shape, observed.shape)
     except ValueError as exc:
@@ -128,6 +130,38 @@ def fit_rigid(
     rotation = np.where(degenerate[..., None, None], np.nan, rotation)
     translation = np.where(degenerate[..., None], np.nan, translation)
     return rotation, translation
+
+
+def _fit_rigid_one(model: np.ndarray, observed: np.ndarray, weights: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fit_rigid` for one point set (N, 3): the same result, without the broadcasting machinery.
+
+    The two-step iteration fits one frame's pose several times per round, where numpy's per-call overhead on
+    the vectorised path is most of the cost.
+    """
+    usable = np.all(np.isfinite(model), axis=1) & np.all(np.isfinite(observed), axis=1)
+    w = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (len(model),):
+        raise ValueError(f"weights must have shape ({len(model)},), got {w.shape}")
+    if np.any(w < 0):
+        raise ValueError("weights must be non-negative")
+    usable &= np.isfinite(w) & (w > 0)
+    nan = np.full((3, 3), np.nan), np.full(3, np.nan)
+    if np.count_nonzero(usable) < 3:
+        return nan
+    w = w[usable] / w[usable].sum()
+    m, y = model[usable], observed[usable]
+    m_bar, y_bar = w @ m, w @ y
+    m_centred = m - m_bar
+    weighted = m_centred * w[:, None]
+    scatter = weighted.T @ m_centred
+    eigenvalues = np.linalg.eigvalsh(scatter)
+    if eigenvalues[1] <= COLLINEAR_RTOL * eigenvalues[2]:
+        return nan
+    u, _, vt = np.linalg.svd(weighted.T @ (y - y_bar))
+    correction = np.array([1.0, 1.0, -1.0 if np.linalg.det(u) * np.linalg.det(vt) < 0 else 1.0])
+    rotation = (vt.T * correction) @ u.T
+    return rotation, y_bar - rotation @ m_bar
 
 
 def ls_palm_pose(

@@ -596,7 +596,9 @@ class LsPoseStage(OperatorStage):
         """The pose (R (3, 3), T (3,)) for the angles (20,), starting from the current pose."""
         keypoints = problem.keypoints(angles)
         best = self._refit(problem, keypoints, rotation, translation)
-        if problem.radius is not None:
+        if problem.radius is not None and not np.array_equal(problem.inliers(rotation, translation, keypoints),
+                                                             problem.weights):
+            # Some keypoint is beyond the radius at the start (else the refit above began with this very fit).
             best = self._better(problem, keypoints, best, fit_rigid(keypoints, problem.observed, problem.weights))
         return best
 

@@ -164,3 +164,21 @@ def test_ls_palm_pose_of_a_left_hand():
     fitted_rotation, fitted_translation = ls_palm_pose(model, angles, observed)
     np.testing.assert_allclose(fitted_rotation, rotation, atol=1e-12)
     np.testing.assert_allclose(fitted_translation, translation, atol=1e-12)
+
+
+def test_single_set_path_equals_the_vectorised_one():
+    rng = np.random.default_rng(12)
+    for case in range(20):
+        model = rng.normal(0, 0.05, (21, 3))
+        observed = model @ Rotation.random(random_state=case).as_matrix().T + rng.normal(0, 0.01, 3)
+        observed += rng.normal(0, 0.001, observed.shape)
+        weights = rng.uniform(0, 1, 21) * (rng.uniform(0, 1, 21) > 0.3)
+        observed[rng.integers(0, 21)] = np.nan
+        if case == 0:
+            weights[3:] = 0.0  # three points
+        if case == 1:
+            model[:] = np.outer(np.linspace(0, 1, 21), [1.0, 2.0, 3.0])  # collinear: NaN on both paths
+        single = fit_rigid(model, observed, weights)
+        batched = fit_rigid(model[None], observed[None], weights[None])
+        for a, b in zip(single, batched, strict=True):
+            np.testing.assert_allclose(a, b[0], rtol=0, atol=1e-12)
