@@ -59,8 +59,9 @@ def main(argv: list[str] | None = None) -> None:
         + table(["pipeline", "figure", "median", "p95", "mean", "frames solved"], rows)
         + "\n\nThe LS baseline takes every detection at face value: the gross outliers reach the triangulated points "
         "and, through the least-squares pose and IK, the whole hand (the paper's point about LS). The default pipeline "
-        "triangulates robustly (the outliers are dropped per view) and then fits the palm by least squares and the "
-        "fingers by gradient IK on the cleaned points; the LMS palm pose and the GA IK join it with issue 6.\n"
+        "triangulates robustly (the outliers are dropped per view), then alternates the LMS palm pose and the GA "
+        "inverse kinematics on one robust error (docs/solve.md); the IK comparison (GA, GA + LM, LM; all keypoints "
+        "and fingertips only; the hard case) is in the `ik` section below.\n"
     )
     print(text)
     update_section("accuracy", text)
