@@ -279,7 +279,8 @@ class MediapipeKeypointsStage(Stage):
     distance to the prediction from the previous frame (its triangulated keypoints projected into this camera,
     the paper's "prediction from t-1") while that is at most ``lost_after`` frames old, else by handedness.
     Images are decoded one frame at a time. A pipeline with a first pass (the median hand model) would run
-    the detector twice, so the detections are kept per frame (float32: about 1 kB per frame and camera).
+    the detector twice, so each frame's detections (float32, 252 bytes per camera) go to a scratch file in the
+    run folder, read back on the second pass and removed at the end: memory stays bounded.
     """
 
     slot, method = "keypoints2d", "mediapipe"
@@ -296,11 +297,14 @@ class MediapipeKeypointsStage(Stage):
         if self.params["hand"] not in ("right", "left"):
             raise ParameterError(f"keypoints2d (mediapipe): hand must be right or left, got {self.params['hand']!r}")
         self._detectors: list[Any] | None = None
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._done = np.zeros(0, dtype=bool)  # frames whose detections are in the scratch file
+        self._scratch: Any = None
+        self._record = (len(context.cameras), 21, 3)  # u, v, score per camera and keypoint
         self._last_points: np.ndarray | None = None  # triangulated keypoints of the last frame with any, (21, 3)
         self._age = 0
         self._projections = extrinsic_matrices(context.rig)
         self.detection_seconds = 0.0
+        self._images = self._found = 0
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         frames = inputs[SESSION]
@@ -308,13 +312,33 @@ class MediapipeKeypointsStage(Stage):
         points = np.full((n, len(self.context.cameras), 21, 2), np.nan)
         scores = np.full((n, len(self.context.cameras), 21), np.nan)
         for i, frame in enumerate(frames["frame"].tolist()):
-            if frame not in self._cache:
-                self._cache[frame] = self._detect(frames["images"][i], frames["camera_times_ns"][i])
-            cached_points, cached_scores = self._cache[frame]
-            points[i], scores[i] = cached_points, cached_scores
+            record = self._recall(frame)
+            if record is None:
+                record = self._detect(frames["images"][i], frames["camera_times_ns"][i])
+                self._remember(frame, record)
+            points[i], scores[i] = record[..., :2], record[..., 2]
         return {DETECTIONS.topic: _frame_header(frames) | {"points": points, "scores": scores}}
 
-    def _detect(self, images: Any, times_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _recall(self, frame: int) -> np.ndarray | None:
+        if frame >= len(self._done) or not self._done[frame]:
+            return None
+        size = int(np.prod(self._record)) * 4
+        self._scratch.seek(frame * size)
+        return np.frombuffer(self._scratch.read(size), dtype=np.float32).reshape(self._record)
+
+    def _remember(self, frame: int, record: np.ndarray) -> None:
+        if self._scratch is None:
+            import tempfile
+
+            self._scratch = tempfile.TemporaryFile(dir=self.context.run_dir)  # removed when closed
+        if frame >= len(self._done):
+            self._done = np.concatenate([self._done, np.zeros(max(frame + 1 - len(self._done), 1024), bool)])
+        self._scratch.seek(frame * record.nbytes)
+        self._scratch.write(record.astype(np.float32).tobytes())
+        self._done[frame] = True
+
+    def _detect(self, images: Any, times_ns: np.ndarray) -> np.ndarray:
+        """u, v, score of the tracked hand per camera and keypoint, shape (C, 21, 3) float32, NaN if not found."""
         import cv2
 
         from mvcap.detector import HandDetector, select_hand
@@ -324,13 +348,13 @@ class MediapipeKeypointsStage(Stage):
             options = {key: self.params[key] for key in ("num_hands", "min_detection_confidence",
                                                          "min_presence_confidence", "min_tracking_confidence")}
             self._detectors = [HandDetector(self.params["model"], mode="video", **options) for _ in cameras]
-        points = np.full((len(cameras), 21, 2), np.nan, dtype=np.float32)
-        scores = np.full((len(cameras), 21), np.nan, dtype=np.float32)
+        record = np.full((len(cameras), 21, 3), np.nan, dtype=np.float32)
         predicted = self._last_points if self._age <= self.params["lost_after"] else None
         for c, (camera, detector) in enumerate(zip(cameras, self._detectors, strict=True)):
             if images[c] is None:
                 continue
             data, _ = images[c]
+            self._images += 1
             image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             if image is None:
                 raise MvcapError(f"/{camera.name}/image at {int(times_ns[c])} ns: the image cannot be decoded")
@@ -340,9 +364,10 @@ class MediapipeKeypointsStage(Stage):
             projected = None if predicted is None else camera.project(predicted)
             choice = select_hand(detections, self.params["hand"], projected, self.params["max_distance_px"])
             if choice is not None:
-                points[c], scores[c] = detections.points[choice], detections.scores[choice]
-        self._update_prediction(points)
-        return points, scores
+                self._found += 1
+                record[c, :, :2], record[c, :, 2] = detections.points[choice], detections.scores[choice]
+        self._update_prediction(record[..., :2])
+        return record
 
     def _update_prediction(self, points: np.ndarray) -> None:
         normalized = np.stack([camera.undistort_points(points[c].astype(np.float64))
@@ -356,12 +381,14 @@ class MediapipeKeypointsStage(Stage):
     def finish(self) -> None:
         for detector in self._detectors or []:
             detector.close()
+        if self._scratch is not None:
+            self._scratch.close()
+            self._scratch = None
 
     def summary(self) -> dict[str, Any]:
-        images = sum(int(np.any(np.isfinite(p[:, :, 0]), axis=1).size) for p, _ in self._cache.values())
-        found = sum(int(np.count_nonzero(np.isfinite(p[:, 0, 0]))) for p, _ in self._cache.values())
-        return {"frames": len(self._cache), "hand found (camera images)": f"{found}/{images}",
-                "detection images/s": round(images / self.detection_seconds, 1) if self.detection_seconds else None}
+        return {"frames": int(self._done.sum()), "hand found (camera images)": f"{self._found}/{self._images}",
+                "detection images/s": round(self._images / self.detection_seconds, 1) if self.detection_seconds
+                else None}
 
 
 class UndistortStage(Stage):
