@@ -1,7 +1,7 @@
 """Peak memory of `mvcap process` against session length: streaming means it must not grow with the frames.
 
 Simulates sessions of increasing length (4 cameras, keypoints only), processes each in a fresh process with the
-LS baseline pipeline and reports its peak resident memory (ru_maxrss). Run: ``python benchmarks/memory.py``;
+default pipeline and reports its peak resident memory (ru_maxrss). Run: ``python benchmarks/memory.py``;
 prints a table and refreshes its section of benchmarks/results.md.
 """
 
@@ -40,7 +40,7 @@ def main() -> None:
             started = time.perf_counter()
             output = subprocess.run(
                 [sys.executable, "-c", CHILD, str(session), str(Path(folder) / f"run{frames}"),
-                 str(REPO / "pipelines" / "hand_multicam_ls.yaml")],
+                 str(REPO / "pipelines" / "hand_multicam.yaml")],
                 capture_output=True, text=True, check=True,
             ).stdout
             wall = time.perf_counter() - started
@@ -51,7 +51,7 @@ def main() -> None:
     growth = peaks[-1] / peaks[0]
     text = (
         "## Memory against session length (`benchmarks/memory.py`)\n\n"
-        "LS baseline pipeline, 4 cameras, keypoints only; peak RSS (VmHWM) of a fresh process per run. "
+        "Default pipeline, 4 cameras, keypoints only; peak RSS (VmHWM) of a fresh process per run. "
         f"Machine: {machine()}."
         "\n\n" + table(["frames", "minutes at 30 fps", "session MB", "peak RSS MB", "wall s"], rows)
         + f"\n\nPeak memory for {LENGTHS[-1] // LENGTHS[0]}x the frames: {growth:.2f}x. The runner streams the "
