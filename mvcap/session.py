@@ -1211,6 +1211,7 @@ class SessionInfo:
     topics: tuple[ChannelInfo, ...]
     has_truth: bool
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    frame_source: str = "keypoints"  # "images" for a session of images only (2D keypoints still to detect)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready types (``mvcap info --json``); coverage maps keypoint names to fractions."""
@@ -1232,6 +1233,7 @@ class SessionInfo:
                 }
                 for camera in self.cameras
             ],
+            "frame_source": self.frame_source,
             "frame_count": self.frame_count,
             "incomplete_frames": self.incomplete_frames,
             "first_frame_ns": self.first_frame_ns,
@@ -1246,7 +1248,7 @@ class SessionInfo:
 
 
 def session_info(path: str | Path, calib: Rig | None = None) -> SessionInfo:
-    """Summarise a session in one streaming pass over its keypoint messages.
+    """Summarise a session in one streaming pass over its keypoint messages (its images if it has no keypoints).
 
     Raises
     ------
@@ -1259,7 +1261,8 @@ def session_info(path: str | Path, calib: Rig | None = None) -> SessionInfo:
     detected = np.zeros((n_cameras, N_KEYPOINTS), dtype=np.int64)
     frame_count = incomplete = 0
     first = last = None
-    for frame in session.iter_frames():
+    source = "images" if session.has_images and not session.has_keypoints else "keypoints"
+    for frame in session.iter_frames(source=source):
         frame_count += 1
         incomplete += not frame.complete
         present += frame.present
@@ -1297,6 +1300,7 @@ def session_info(path: str | Path, calib: Rig | None = None) -> SessionInfo:
         first_frame_ns=first,
         last_frame_ns=last,
         frame_period_ns=period,
+        frame_source=source,
         duration_s=span + (period / 1e9 if period and frame_count else 0.0),
         rate_fps=1e9 / period if period else None,
         topics=tuple(session.channels()),
@@ -1342,7 +1346,10 @@ def format_info(info: SessionInfo) -> str:
         )
     if info.frame_count:
         incomplete = f"{info.incomplete_frames} incomplete (some camera missing)"
-        lines.append(f"Frames       {info.frame_count} multi-view frames, {incomplete}")
+        of_images = " of images" if info.frame_source == "images" else ""
+        lines.append(f"Frames       {info.frame_count} multi-view frames{of_images}, {incomplete}")
+        if info.frame_source == "images":
+            lines.append("             no 2D keypoints yet: `mvcap process` runs the hand detector on the images")
         rate = "unknown" if info.rate_fps is None else f"{info.rate_fps:.3f} fps"
         period = (
             "" if info.frame_period_ns is None else f" (frame period {info.frame_period_ns / 1e6:.3f} ms)"

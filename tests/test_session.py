@@ -234,6 +234,9 @@ def test_images_truth_detection_truth_and_metadata(tmp_path: Path) -> None:
     assert len(image_frames) == 3 and image_frames[1].images[session.cameras.index("front")][1] == "jpeg"
     assert [f.timestamp_ns for f in image_frames] == [START_NS + i * PERIOD_NS for i in range(3)]
     assert np.all(np.isnan(image_frames[0].points)) and image_frames[2].source_frames.max() == 2
+    info = session_info(session.path)
+    assert info.frame_source == "images" and info.frame_count == 3
+    assert "of images" in format_info(info)
 
 
 def test_identical_writes_are_byte_identical(tmp_path: Path) -> None:
