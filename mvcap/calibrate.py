@@ -1099,7 +1099,9 @@ class _IntrinsicProblem:
         rotations = Rotation.from_rotvec(poses[:, :3]).as_matrix()
         in_camera = np.einsum("pij,pj->pi", rotations[self.point_view], self.object_points) + poses[self.point_view, 3:]
         depth = np.maximum(in_camera[:, 2], 1e-9)
-        xy = in_camera[:, :2] / depth[:, None]
+        # A trial pose can put corners behind or beside the camera; bounding x/z, y/z (100 is 89.4 deg off axis,
+        # far outside any lens) keeps the distortion polynomial finite instead of overflowing.
+        xy = np.clip(in_camera[:, :2] / depth[:, None], -100.0, 100.0)
         k1, k2, p1, p2, k3 = dist
         x, y = xy[:, 0], xy[:, 1]
         r2 = x * x + y * y
