@@ -14,8 +14,8 @@ search stops after ``patience`` generations without improvement. The initial pop
 given seeds (the previous frame's angles and the current estimate) and random strings.
 
 The whole GA, all five fingers, runs in one compiled call (numba): the population of one finger is a
-few dozen strings, far too small for numpy's per-call overhead to amortise (a numpy GA of the same
-size measured 26 ms per call, see benchmarks/results.md). Trigonometry is tabulated per gene level,
+few dozen strings, far too small for numpy's per-call overhead to amortise (the same GA in vectorised
+numpy, all five fingers per call, takes 15x as long: benchmarks/ga_kernel.py). Trigonometry is tabulated per gene level,
 and the chain's cumulative flexions combine by the angle-addition formulas, so a candidate costs a
 few dozen multiply-adds. The random numbers come from our own xorshift generator, seeded per call, so
 the same seed gives the same angles on every machine and numba version.
