@@ -151,6 +151,8 @@ _MAX_INTRINSIC_VIEWS = 40
 _MIN_INTRINSIC_VIEWS = 4
 # Views whose per-view RMS exceeds this multiple of the median are dropped once (blur, misdetections).
 _REJECT_FACTOR = 3.0
+# ... unless dropping at most this share of the view's corners (single misdetected corners) brings it back under.
+_MAX_OUTLIER_CORNERS = 0.1
 # k3 is freed only when the held-out check lowers the prediction RMS of unseen views by this fraction.
 _K3_MIN_GAIN = 0.01
 _K3_FOLDS = 4
@@ -996,6 +998,8 @@ class IntrinsicFit:
         Share of the cells of an 8-column grid over the image that hold a used corner.
     per_view_rms_px : dict of int to float
         Frame -> per-view RMS of the final fit.
+    dropped_corners : dict of int to int
+        Frame -> number of outlier corners removed from a view that was kept.
     """
 
     camera: Camera
@@ -1007,6 +1011,7 @@ class IntrinsicFit:
     holdout_rms_px: tuple[float, float]
     coverage: float
     per_view_rms_px: Mapping[int, float]
+    dropped_corners: Mapping[int, int] = field(default_factory=dict)
 
 
 def _coverage_grid(image_size: tuple[int, int]) -> tuple[int, int]:
@@ -1043,6 +1048,31 @@ def _select_for_coverage(views: Sequence[ViewDetection], image_size: tuple[int, 
         available[best] = False
         counts += histograms[best]
     return sorted(chosen)
+
+
+def _without_outlier_corners(board: Board, view: ViewDetection, K: np.ndarray, dist: np.ndarray, limit_px: float
+                             ) -> ViewDetection | None:
+    """The view without its outlier corners if that brings its RMS under ``limit_px``, else None (reject it).
+
+    A single misdetected corner (a ChArUco corner interpolated from a wrong marker, a chessboard corner on a
+    reflection) sinks a view's RMS. With the camera's intrinsics, the view's pose alone is refitted and its
+    worst corner dropped, one at a time (at most :data:`_MAX_OUTLIER_CORNERS` of the corners), until the RMS
+    is under the limit; a view whose error is spread over its corners (blur, a bad board) stays rejected.
+    """
+    objects = board.object_points()[view.ids].astype(np.float64)
+    pixels = view.pixels.astype(np.float64)
+    keep = np.ones(view.ids.size, dtype=bool)
+    for _ in range(int(_MAX_OUTLIER_CORNERS * view.ids.size)):
+        fit = _view_pose(objects[keep], pixels[keep], K, dist)
+        if fit is None:
+            return None
+        projected, _ = cv2.projectPoints(objects, fit[0][:3], fit[0][3:], K, dist)
+        residuals = np.where(keep, np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1), -np.inf)
+        keep[int(np.argmax(residuals))] = False
+        refit = _view_pose(objects[keep], pixels[keep], K, dist)
+        if refit is not None and refit[1] <= limit_px:
+            return view.with_corners(view.ids[keep], view.pixels[keep])
+    return None
 
 
 def _view_pose(
@@ -1372,13 +1402,20 @@ def calibrate_intrinsics(
     median = float(np.median(per_view))
     too_high = per_view > _REJECT_FACTOR * median
     rejected: dict[int, str] = {}
+    dropped: dict[int, int] = {}
     if too_high.any() and len(selected) - int(too_high.sum()) >= _MIN_INTRINSIC_VIEWS:
-        rejected = {
-            view.frame: f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px"
-            for view, error, high in zip(selected, per_view, too_high, strict=True)
-            if high
-        }
-        selected = [view for view, high in zip(selected, too_high, strict=True) if not high]
+        kept = []
+        for view, error, high in zip(selected, per_view, too_high, strict=True):
+            cleaned = _without_outlier_corners(board, view, K, dist, _REJECT_FACTOR * median) if high else view
+            if cleaned is None:
+                rejected[view.frame] = f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px"
+                continue
+            if cleaned is not view:
+                dropped[view.frame] = view.ids.size - cleaned.ids.size
+                log.info("camera %s frame %d: %d outlier corners dropped (per-view RMS %.3g px)", name, view.frame,
+                         dropped[view.frame], error)
+            kept.append(cleaned)
+        selected = kept
         rms, K, dist, per_view = _calibrate(board, selected, image_size, k3_free, start=(K, dist))
     coverage = np.sum([_cell_histogram(view.pixels, image_size) for view in selected], axis=0)
     camera = Camera(name, image_size, K, dist if k3_free else dist[:4], rms_px=rms)
@@ -1392,6 +1429,7 @@ def calibrate_intrinsics(
         holdout_rms_px=holdout,
         coverage=float(np.mean(coverage > 0)),
         per_view_rms_px={view.frame: float(e) for view, e in zip(selected, per_view, strict=True)},
+        dropped_corners=dropped,
     )
 
 
@@ -1664,7 +1702,7 @@ class ViewRecord:
     status : {"calibration", "held out", "rejected", "no board"}
         ``calibration``: used for the extrinsics (and the intrinsics when it is in ``intrinsics``).
     reason : str
-        Why it was rejected (empty otherwise).
+        Why it was rejected; for a view used, the outlier corners left out of the intrinsic fit (else empty).
     corners : int
     attempt : str or None
         Detection attempt that found the board (:data:`DETECTION_ATTEMPTS`).
@@ -1964,6 +2002,10 @@ class CalibrationReport:
                 for r in c.views if r.status == "rejected"
             ]
         out += skipped or ["- none"]
+        trimmed = [f"- {c.name} frame {r.frame} (`{Path(r.source).name}`): {r.reason}"
+                   for c in self.cameras for r in c.views if r.status == "calibration" and r.reason]
+        if trimmed:
+            out += ["", "Views kept without a few misdetected corners:", "", *trimmed]
         out += [
             "",
             "## Intrinsics",
@@ -2576,6 +2618,8 @@ def _run(
                 status, reason = "held out", ""
             else:
                 status, reason = "calibration", ""
+                if fit is not None and view.frame in fit.dropped_corners:
+                    reason = f"{fit.dropped_corners[view.frame]} outlier corners left out of the intrinsic fit"
             records[key] = ViewRecord(
                 view.frame, view.source, status, reason, int(view.ids.size), view.attempt,
                 status == "calibration" and view.frame in used_for_intrinsics,

@@ -488,6 +488,21 @@ def _synthetic_views(camera: Camera, board: Board, n_views: int, noise_px: float
     return views
 
 
+def test_a_view_with_a_few_misdetected_corners_keeps_its_other_corners() -> None:
+    camera = Camera("c", (WIDTH, HEIGHT), [[600.0, 0, 322.0], [0, 601.0, 238.0], [0, 0, 1]],
+                    (-0.25, 0.12, 0.001, -0.0007, 0.0))
+    views = _synthetic_views(camera, BOARD, 12, 0.05, seed=2)
+    bad = views[5]
+    pixels = bad.pixels.copy()
+    pixels[[3, 9]] += [[15.0, -9.0], [-12.0, 14.0]]  # two corners misdetected by ~17 px, the rest exact
+    views[5] = ViewDetection("c", 5, "", bad.image_size, bad.ids, pixels, "plain")
+    fit = calibrate_intrinsics(BOARD, views, (WIDTH, HEIGHT), "c", seed=0)
+    assert not fit.rejected and 5 in fit.used
+    assert dict(fit.dropped_corners) == {5: 2}
+    # With the two bad corners gone the view fits like the others (0.05 px noise per axis).
+    assert fit.per_view_rms_px[5] < 3 * np.median(list(fit.per_view_rms_px.values()))
+
+
 @pytest.mark.parametrize(("k3", "expect_free"), [(0.0, False), (-0.35, True)])
 def test_intrinsics_accuracy_k3_choice_and_rejection(k3: float, expect_free: bool) -> None:
     noise = 0.05
