@@ -41,6 +41,7 @@ import numpy as np
 import yaml
 
 from mvcap.camera import UNIT_SCALES, CalibrationError, Camera, Rig, load_anipose, load_rig
+from mvcap.files import read_text
 
 __all__ = [
     "FORMATS",
@@ -296,12 +297,7 @@ def _plain_value(value: Any) -> Any:
 
 def _read_plain_yaml(path: Path) -> dict[str, Any] | None:
     """The top level of a YAML file without OpenCV's ``%YAML`` directive; None for OpenCV's own YAML."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise _error(path, f"cannot read calibration ({exc.strerror or exc})") from exc
-    except UnicodeDecodeError as exc:
-        raise _error(path, "not a UTF-8 text file") from exc
+    text = read_text(path, "calibration", CalibrationImportError)
     if text.lstrip().startswith("%YAML"):
         return None
     try:
@@ -498,12 +494,7 @@ def _read_labelled_numbers(path: Path) -> dict[str, np.ndarray]:
     The first section of each label wins: ``rot_trans_c1.dat`` repeats ``R:``/``T:`` after a comment for
     the cam0 -> cam1 transform, which is not a world -> camera pose.
     """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise _error(path, f"cannot read calibration ({exc.strerror or exc})") from exc
-    except UnicodeDecodeError as exc:
-        raise _error(path, "not a UTF-8 text file") from exc
+    text = read_text(path, "calibration", CalibrationImportError)
     sections: dict[str, list[float]] = {}
     current: list[float] | None = None
     skipping = False

@@ -22,8 +22,9 @@ from mvcap.detector import (
     keypoint_distances,
     select_hand,
 )
-from mvcap.models import ModelNotFoundError, hand_model_path
+from mvcap.models import ModelNotFoundError
 from mvcap.triangulation import extrinsic_matrices, normalized_observations, triangulate_dlt
+from tests.detector_check import require_hand_detector
 
 # --------------------------------------------------------------------------------------------------------------
 # Synthetic detections (no MediaPipe needed)
@@ -195,14 +196,7 @@ def _read_frames(path: Path, wanted: set[int]) -> dict[int, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def real_video() -> tuple[Rig, list[dict[int, np.ndarray]]]:
-    try:
-        import mediapipe  # noqa: F401
-    except ImportError:
-        pytest.skip("mediapipe is not installed (pip install 'mvcap[mediapipe]' && pip install --no-deps mediapipe)")
-    try:
-        hand_model_path()
-    except ModelNotFoundError as exc:
-        pytest.skip(str(exc))
+    require_hand_detector()
     videos = [DATA / "media" / f"cam{index}_test.mp4" for index in (0, 1)]
     if not all(video.is_file() for video in videos):
         pytest.skip(f"the handpose3d stereo videos are not in {DATA / 'media'}")

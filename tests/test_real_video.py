@@ -19,10 +19,10 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from mvcap.camera import load_rig
 from mvcap.hand import BONES
 from mvcap.mcap_io import McapReader
-from mvcap.models import ModelNotFoundError, hand_model_path
 from mvcap.replay import replay_run
 from mvcap.ros2 import ROS2_MSGDEFS
 from mvcap.session import Session
+from tests.detector_check import require_hand_detector
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "handpose3d_stereo_hands"
 FRAMES = 60  # the hand enters both views at about frame 18
@@ -43,14 +43,7 @@ def nan_array(value: object) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def real_run(tmp_path_factory) -> tuple[Path, Path]:
-    try:
-        import mediapipe  # noqa: F401
-    except ImportError:
-        pytest.skip("mediapipe is not installed (pip install 'mvcap[mediapipe]' && pip install --no-deps mediapipe)")
-    try:
-        hand_model_path()
-    except ModelNotFoundError as exc:
-        pytest.skip(str(exc))
+    require_hand_detector()
     if not (DATA / "media" / "cam0_test.mp4").is_file():
         pytest.skip(f"the handpose3d stereo recording is not in {DATA} (it lives beside the repository, not in it)")
     folder = tmp_path_factory.mktemp("real")
