@@ -25,7 +25,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from mvcap.hand import ABDUCTION_SIGN, FINGER_KEYPOINTS, N_JOINTS, N_KEYPOINTS, HandModel
 from mvcap.objective import CHAIN_DEPENDENCE, hand_error, observation_weights
@@ -292,6 +291,10 @@ def ik_lm(
     def jacobian(x: np.ndarray) -> np.ndarray:
         evaluate(x)
         return cache["jacobian"]
+
+    # Imported here, not at module level: scipy.optimize takes ~0.3 s to import, a third of the start-up of every
+    # `mvcap process`, and the default pipeline (GA) does not need it.
+    from scipy.optimize import least_squares
 
     limits = model.free_limits[active]
     solution = least_squares(

@@ -34,7 +34,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from mvcap.camera import Camera, Rig
@@ -505,6 +504,8 @@ def _pinch_pose(hand: HandModel, finger: int, gap: float = 0.008) -> np.ndarray:
         free[joints] = values
         keypoints = forward_kinematics(coupled, coupled.expand(free))
         return float(np.linalg.norm(keypoints[4] - keypoints[tip]))
+
+    from scipy.optimize import minimize  # here: importing scipy.optimize costs every CLI command ~0.3 s
 
     result = minimize(
         lambda v: (tip_gap(v) - gap) ** 2, bounds.mean(axis=1), bounds=bounds, method="L-BFGS-B"

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.optimize
 from scipy.optimize import OptimizeResult
 from scipy.spatial.transform import Rotation
 
-import mvcap.ik
 from mvcap.hand import (
     DIP_PIP_RATIO,
     FINGER_KEYPOINTS,
@@ -127,7 +127,7 @@ def test_returns_the_start_if_the_optimiser_ends_worse(monkeypatch):
     def worse(fun, x0, **kwargs):
         return OptimizeResult(x=np.clip(x0 + 0.5, *kwargs["bounds"]), nfev=7, status=0, success=False)
 
-    monkeypatch.setattr(mvcap.ik, "least_squares", worse)
+    monkeypatch.setattr(scipy.optimize, "least_squares", worse)  # ik_lm imports it when called
     result = ik_lm(MODEL, rotation, translation, observed, None, start)
     np.testing.assert_array_equal(result.free, start)
     assert result.error == result.initial_error and result.nfev == 7 and not result.success
