@@ -285,16 +285,12 @@ def _camera_topics(args: argparse.Namespace) -> dict[str, str] | None:
 
 
 def _pipeline_for(session: Path, args: argparse.Namespace):
-    """The --pipeline, or the default for the session's content, with --hand and the --set overrides."""
-    from mvcap.pipeline import DEFAULT_PIPELINE, VIDEO_PIPELINE, default_pipeline_path, load_pipeline, with_overrides
-    from mvcap.ros2 import is_ros2_bag
-    from mvcap.session import Session
+    """The --pipeline, or the default for the input's content, with --hand and the --set overrides."""
+    from mvcap.pipeline import DEFAULT_PIPELINE, default_pipeline_path, load_pipeline, with_overrides
 
-    path = args.pipeline
-    if path is None:
-        path = VIDEO_PIPELINE if is_ros2_bag(session) else default_pipeline_path(Session.open(session))
-        if path != DEFAULT_PIPELINE:
-            log.info("%s: no 2D keypoints, only images: pipeline %s (hand detector)", session, path.name)
+    path = args.pipeline or default_pipeline_path(session)
+    if path != DEFAULT_PIPELINE and args.pipeline is None:
+        log.info("%s: no 2D keypoints, only images: pipeline %s (hand detector)", session, path.name)
     overrides = list(args.overrides) + ([f"keypoints2d.hand={args.hand}"] if args.hand else [])
     return with_overrides(load_pipeline(path), overrides)
 

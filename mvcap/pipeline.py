@@ -495,8 +495,13 @@ def frame_source(pipeline: Pipeline) -> str:
     return "images" if STAGE_CLASSES[(config.slot, config.method)].reads_images else "keypoints"
 
 
-def default_pipeline_path(session: Session) -> Path:
-    """The pipeline for a session when none is given: a session of images only runs the hand detector."""
+def default_pipeline_path(input_path: str | Path) -> Path:
+    """The pipeline for an input when none is given: a ROS 2 bag or a session of images only runs the detector."""
+    from mvcap.ros2 import is_ros2_bag
+
+    if is_ros2_bag(input_path):
+        return VIDEO_PIPELINE
+    session = Session.open(input_path)
     return VIDEO_PIPELINE if session.has_images and not session.has_keypoints else DEFAULT_PIPELINE
 
 
@@ -557,7 +562,7 @@ def process_session(
     converted = run_dir.parent / f".{run_dir.name}.bag-{os.getpid()}.mcap"
     try:
         log.info("%s: ROS 2 bag: streaming its images into a temporary session", session_path)
-        pipeline = pipeline or load_pipeline(VIDEO_PIPELINE)
+        pipeline = pipeline or load_pipeline(default_pipeline_path(session_path))
         topics = dict(pipeline.camera_topics) | dict(camera_topics or {})
         convert_ros2_bag(session_path, converted, topics or None, rig=calib)
         return _process(converted, session_path, input_hash, run_dir, pipeline, None, True)
@@ -575,7 +580,7 @@ def _folder_sha256(folder: Path) -> str:
 def _process(session_path: Path, label: Path, input_hash: str, run_dir: Path, pipeline: Pipeline | None,
              calib: Rig | None, force: bool) -> RunSummary:
     session = Session.open(session_path, calib=calib)
-    pipeline = pipeline or load_pipeline(default_pipeline_path(session))
+    pipeline = pipeline or load_pipeline(default_pipeline_path(session_path))
     rig = check_session(session, pipeline)
     summary = RunSummary(str(label), run_dir)
     if not force and run_is_up_to_date(run_dir, input_hash, pipeline):
