@@ -123,7 +123,7 @@ class TopicSpec:
                     array = np.full(shape, np.nan)
                     for i, v in enumerate(values):
                         row = np.array(_none_to_nan(v), dtype=np.float64)
-                        array[i][tuple(slice(0, n) for n in row.shape)] = row
+                        array[(i, *(slice(0, n) for n in row.shape))] = row  # scalar fields too
                 else:
                     array = np.array(values, dtype=_DTYPES[f.kind]).reshape(shape)
                 out[f.name] = array

@@ -16,6 +16,7 @@ SPEC = TopicSpec(
         Field("points", ("C", 21, 2), "float", "pixels", nullable=True),
         Field("count", (21,), "int", "views"),
         Field("ok", (), "bool", "flag"),
+        Field("error", (), "float", "a scalar per frame", nullable=True),
         Field("trace", ("*",), "float", "ragged"),
     ),
     per_camera_names=True,
@@ -28,8 +29,10 @@ def make_batch(rng: np.random.Generator, n: int = 5) -> dict[str, np.ndarray]:
     trace = np.full((n, 4), np.nan)
     for i in range(n):
         trace[i, : i % 4 + 1] = rng.normal(size=i % 4 + 1)
+    error = rng.random(n)
+    error[2] = np.nan
     return {"frame": np.arange(n), "timestamp_ns": 10**18 + np.arange(n) * 33_333_333, "points": points,
-            "count": rng.integers(0, 4, size=(n, 21)), "ok": rng.random(n) > 0.5, "trace": trace}
+            "count": rng.integers(0, 4, size=(n, 21)), "ok": rng.random(n) > 0.5, "error": error, "trace": trace}
 
 
 def test_messages_round_trip_exactly_through_json():
@@ -52,7 +55,7 @@ def test_log_time_is_the_frame_time():
 def test_schema_describes_every_field():
     schema = SPEC.json_schema()
     assert schema["title"] == "mvcap.Demo"
-    assert set(schema["required"]) == {"frame", "timestamp_ns", "cameras", "points", "count", "ok", "trace"}
+    assert set(schema["required"]) == {"frame", "timestamp_ns", "cameras", "points", "count", "ok", "error", "trace"}
     points = schema["properties"]["points"]
     assert points["type"] == "array" and points["items"]["items"]["minItems"] == 2
     assert points["items"]["items"]["items"]["type"] == ["number", "null"]
