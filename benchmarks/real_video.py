@@ -30,6 +30,7 @@ import numpy as np
 
 from mvcap.hand import BONES, KEYPOINT_NAMES
 from mvcap.mcap_io import McapReader
+from mvcap.replay import read_run_topic
 from mvcap.session import Session
 
 from _report import machine, table, update_section
@@ -38,13 +39,6 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO.parent / "shared" / "data" / "handpose3d_stereo_hands"
 STRIP = REPO / "docs" / "real_video_strip.png"
 STRIP_FRAMES = (60, 150, 240, 330)
-
-
-def nan_array(value: object) -> np.ndarray:
-    """A decoded run message field (nested lists, None for null) as a float array with NaN."""
-    if isinstance(value, list):
-        return np.array([nan_array(v) for v in value], dtype=float)
-    return np.array(np.nan if value is None else value, dtype=float)
 
 
 def run_cli(*args: str) -> float:
@@ -77,11 +71,10 @@ def _around(image: np.ndarray, pixels: np.ndarray, margin: float = 0.35, smalles
     return image[y0:y0 + side, x0:x0 + side]
 
 
-def draw_strip(session_path: Path, run_mcap: Path, out: Path, tile: int = 240) -> None:
+def draw_strip(session_path: Path, detected: np.ndarray, states: dict, out: Path, tile: int = 240) -> None:
+    """Detections (F, C, 21, 2) and the fitted hand (the /solve/state batch) over frames of every camera."""
     session = Session.open(session_path)
     rig = session.rig
-    states = {m["frame"]: m for _, _, m in McapReader(run_mcap).iter_messages(["/solve/state"])}
-    detections = {m["frame"]: m for _, _, m in McapReader(run_mcap).iter_messages(["/keypoints2d/detections"])}
     rows = []
     for c, camera in enumerate(rig.cameras):
         images = [cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -89,12 +82,11 @@ def draw_strip(session_path: Path, run_mcap: Path, out: Path, tile: int = 240) -
         tiles = []
         for frame in STRIP_FRAMES:
             image = images[frame].copy()
-            detected = nan_array(detections[frame]["points"])[c]
-            for u, v in detected[np.isfinite(detected[:, 0])]:
+            points = detected[frame, c]
+            for u, v in points[np.isfinite(points[:, 0])]:
                 cv2.circle(image, (round(u), round(v)), 4, (0, 200, 255), -1, cv2.LINE_AA)
-            state = states[frame]
-            if state["solved"]:
-                fitted = camera.project(nan_array(state["keypoints"]))
+            if states["solved"][frame]:
+                fitted = camera.project(states["keypoints"][frame])
                 for a, b in BONES:
                     cv2.line(image, tuple(np.round(fitted[a]).astype(int)), tuple(np.round(fitted[b]).astype(int)),
                              (60, 255, 60), 2, cv2.LINE_AA)
@@ -119,17 +111,18 @@ def main(argv: list[str] | None = None) -> None:
                            str(args.data / "camera_parameters"), "--unit", args.unit, "-o", str(session))
         process_s = run_cli("process", str(session), "-o", str(run))
         reader = McapReader(run / "run.mcap")
-        detected = np.array([nan_array(m["points"]) for _, _, m in reader.iter_messages(["/keypoints2d/detections"])])
-        points3d = np.array([nan_array(m["points"]) for _, _, m in reader.iter_messages(["/triangulate/points3d"])])
-        states = [m for _, _, m in reader.iter_messages(["/solve/state"])]
+        n_cameras = len(Session.open(session).cameras)
+        detected = read_run_topic(reader, "/keypoints2d/detections", n_cameras)["points"]
+        points3d = read_run_topic(reader, "/triangulate/points3d", n_cameras)["points"]
+        states = read_run_topic(reader, "/solve/state", n_cameras)
         metrics = [m for _, _, m in reader.iter_messages(["/metrics"])]
         log = (run / "run.log").read_text()
-        draw_strip(session, run / "run.mcap", STRIP)
+        draw_strip(session, detected, states, STRIP)
 
     seen_by_both = np.all(np.isfinite(detected[:, :, 0, 0]), axis=1)
-    solved = np.array([s["solved"] for s in states])
+    solved = states["solved"]
     reprojection = np.array([np.nan if m["reproj_err_px"] is None else m["reproj_err_px"] for m in metrics])
-    fitted = np.array([nan_array(s["keypoints"]) if s["solved"] else np.full((21, 3), np.nan) for s in states])
+    fitted = states["keypoints"]  # NaN where not solved
     triangulated_cv = coefficient_of_variation(bone_lengths(points3d))
     fitted_cv = coefficient_of_variation(bone_lengths(fitted[solved]))
 

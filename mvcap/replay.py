@@ -39,10 +39,18 @@ from mvcap.session import Session
 from mvcap.stages import SESSION, TOPICS, Stage, StageContext
 from mvcap.topics import Batch
 
-__all__ = ["replay_run"]
+__all__ = ["read_run_topic", "replay_run"]
 
 log = logging.getLogger("mvcap.replay")
 OPERATORS = ("pose", "ik")
+
+
+def read_run_topic(reader: McapReader, topic: str, n_cameras: int) -> Batch:
+    """Every message of a run's stage topic as one batch (arrays with a leading frame axis, null -> NaN).
+
+    ``n_cameras`` is the run's camera count (its ``cameras`` metadata); the inverse of the runner's logging.
+    """
+    return TOPICS[topic].batch([m for _, _, m in reader.iter_messages([topic])], n_cameras, str(reader.path))
 
 
 def _stages_to_run(slots: Sequence[str], stage: str, only: bool) -> list[str]:
@@ -165,8 +173,7 @@ def _recorded_input(reader: McapReader, run_mcap: Path, stages: Sequence[Stage],
     per_frame = [t for t in needed if t not in whole_run]
     if "/sync/frames" in available and "/sync/frames" not in produced and "/sync/frames" not in per_frame:
         per_frame.append("/sync/frames")  # per-camera capture times, for the image annotations
-    recorded = {topic: TOPICS[topic].batch([m for _, _, m in reader.iter_messages([topic])], n_cameras,
-                                           str(run_mcap)) for topic in whole_run}
+    recorded = {topic: read_run_topic(reader, topic, n_cameras) for topic in whole_run}
     # Copied unchanged: images, ground truth, and every stage topic no re-run stage writes.
     copied = [t for t in available if t.startswith("/truth/") or t.endswith("/image")
               or (t in TOPICS and t not in produced)]

@@ -19,7 +19,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from mvcap.camera import load_rig
 from mvcap.hand import BONES
 from mvcap.mcap_io import McapReader
-from mvcap.replay import replay_run
+from mvcap.replay import read_run_topic, replay_run
 from mvcap.ros2 import ROS2_MSGDEFS
 from mvcap.session import Session
 from tests.detector_check import require_hand_detector
@@ -33,12 +33,6 @@ UNIT = "0.0435"
 
 def cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mvcap.cli", *args], capture_output=True, text=True)
-
-
-def nan_array(value: object) -> np.ndarray:
-    if isinstance(value, list):
-        return np.array([nan_array(v) for v in value], dtype=float)
-    return np.array(np.nan if value is None else value, dtype=float)
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +53,8 @@ def real_run(tmp_path_factory) -> tuple[Path, Path]:
 def test_hand_is_solved_where_both_views_see_it(real_run):
     _, run = real_run
     reader = McapReader(run / "run.mcap")
-    detections = np.array([nan_array(m["points"]) for _, _, m in reader.iter_messages(["/keypoints2d/detections"])])
-    solved = np.array([m["solved"] for _, _, m in reader.iter_messages(["/solve/state"])])
+    detections = read_run_topic(reader, "/keypoints2d/detections", 2)["points"]
+    solved = read_run_topic(reader, "/solve/state", 2)["solved"]
     both = np.all(np.isfinite(detections[:, :, 0, 0]), axis=1)
     assert len(solved) == FRAMES and both.sum() >= 30
     assert np.mean(solved[both]) >= 0.9
@@ -76,7 +70,7 @@ def test_fit_reprojects_onto_the_detections_and_bones_stay_constant(real_run):
     # MediaPipe's landmarks scatter by sigma ~ 4-5 px on these 720x720 images (docs/detector.md); a fitted hand
     # cannot follow that scatter, so its median distance to the detections is about sigma; 10 px is a gross miss.
     assert np.median(reprojection) <= 10.0
-    points = np.array([nan_array(m["points"]) for _, _, m in reader.iter_messages(["/triangulate/points3d"])])
+    points = read_run_topic(reader, "/triangulate/points3d", 2)["points"]
     bones = np.array(BONES)
     lengths = np.linalg.norm(points[:, bones[:, 0]] - points[:, bones[:, 1]], axis=-1)
     variation = np.nanstd(lengths, axis=0) / np.nanmean(lengths, axis=0)
