@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mvcap.mcap_io import McapReader
-from mvcap.pipeline import load_pipeline, process_session
+from mvcap.formats.mcap_io import McapReader
+from mvcap.pipeline.runner import load_pipeline, process_session
 
 from _report import machine, table, update_section
 

@@ -1,24 +1,25 @@
 """mvcap's multi-camera calibration side by side with aniposelib's ``CameraGroup.calibrate_rows`` (issue 4).
 
 Both tools get the same synthetic ChArUco detections, made here from a fixed seed: board poses spread over
-the volume the cameras share (:func:`mvcap.board_render.sample_board_poses`), the true corners projected
-with lens distortion (:meth:`mvcap.camera.Camera.project`), views more oblique than 70 deg and corners
-outside the image dropped (:func:`mvcap.board_render.visible_corners`), views with fewer than 6 corners
+the volume the cameras share (:func:`mvcap.sim.boards.sample_board_poses`), the true corners projected
+with lens distortion (:meth:`mvcap.geometry.camera.Camera.project`), views more oblique than 70 deg and corners
+outside the image dropped (:func:`mvcap.sim.boards.visible_corners`), views with fewer than 6 corners
 dropped, Gaussian noise on every corner and, in one variant, a share of gross outliers. Data sets: the
 sample rig ``calib/sample_rig_truth.yaml`` (4 cameras) with 0.3 px noise, 0.05 px noise, and 0.3 px noise
-plus 2 % outliers (10-40 px off); ``mvcap.simulate.make_rig(8, seed=1)`` with 0.3 px noise (``--full``: also
+plus 2 % outliers (10-40 px off); ``mvcap.sim.simulate.make_rig(8, seed=1)`` with 0.3 px noise (``--full``: also
 with 0.05 px and with outliers).
 
 Methods, each started from the same intrinsics, (a) the true ones or (b) a per-camera
 ``cv2.calibrateCamera`` on the same detections (k3 fixed at zero, OpenCV's other defaults):
 
-- ``mvcap`` = :func:`mvcap.bundle.calibrate_extrinsics` with the intrinsics fixed (from the true ones only),
+- ``mvcap`` = :func:`mvcap.calibration.bundle.calibrate_extrinsics` with the intrinsics fixed (from the true ones only),
   ``mvcap +intr`` with ``refine_intrinsics=True``;
 - ``anipose`` = ``calibrate_rows(..., init_intrinsics=False, only_extrinsics=True)`` (intrinsics fixed, from
   the true ones only), ``anipose +intr`` = its default, which refines one focal length and k1 per camera and
   sets the other distortion coefficients to zero (its camera model);
 - and each tool on its own from the detections alone: ``mvcap own`` = mvcap's intrinsic calibration
-  (:func:`mvcap.calibrate.calibrate_intrinsics`, the stage :func:`mvcap.calibrate.calibrate_boards` runs on
+  (:func:`mvcap.calibration.calibrate.calibrate_intrinsics`, the stage
+  :func:`mvcap.calibration.calibrate.calibrate_boards` runs on
   its detections) then ``calibrate_extrinsics(refine_intrinsics=True)``; ``anipose own`` =
   ``calibrate_rows(init_intrinsics=True)`` (``cv2.initCameraMatrix2D``, zero distortion) with its defaults.
 
@@ -60,20 +61,21 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
-from mvcap.board import SAMPLE_BOARD, Board
-from mvcap.board_render import sample_board_poses, true_corner_pixels, visible_corners
-from mvcap.bundle import BoardObservation, calibrate_extrinsics
-from mvcap.calibrate import ViewDetection, calibrate_intrinsics, view_problem
-from mvcap.camera import Camera, Rig, load_rig
+from mvcap.calibration.board import SAMPLE_BOARD, Board
+from mvcap.calibration.bundle import BoardObservation, calibrate_extrinsics
+from mvcap.calibration.calibrate import ViewDetection, calibrate_intrinsics, view_problem
 from mvcap.errors import MvcapError
-from mvcap.simulate import make_rig
+from mvcap.formats.rig_io import load_rig
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.sim.boards import sample_board_poses, true_corner_pixels, visible_corners
+from mvcap.sim.simulate import make_rig
 
 from _report import machine, table, update_section
 
 REPO = Path(__file__).resolve().parents[1]
 PEERS_DOC = "benchmarks/peers.md"
 
-# A view needs this many corners to count as a detection (mvcap.calibrate.view_problem's minimum).
+# A view needs this many corners to count as a detection (mvcap.calibration.calibrate.view_problem's minimum).
 MIN_VIEW_CORNERS = 6
 # Gross outliers land this far (pixels, uniform) from the true corner, in a random direction: a
 # misread corner id or a corner snapped to a marker edge is off by a fraction of a square to a square.
@@ -126,7 +128,7 @@ class View:
     camera : str
     frame : int
     ids : array of int, shape (M,)
-        Corner ids (rows of :meth:`mvcap.board.Board.object_points`), ascending.
+        Corner ids (rows of :meth:`mvcap.calibration.board.Board.object_points`), ascending.
     pixels : array, shape (M, 2)
         Detected corners, pixels of the distorted image.
     outlier : array of bool, shape (M,)
@@ -241,7 +243,7 @@ def _quiet_logs() -> Iterator[None]:
 def opencv_intrinsics(board: Board, views: Sequence[View], camera: Camera) -> Camera:
     """Per-camera ``cv2.calibrateCamera`` on the camera's views (k3 fixed at zero): the shared start (b).
 
-    Views that :func:`mvcap.calibrate.view_problem` finds unusable (corners on one line, board tiny in the
+    Views that :func:`mvcap.calibration.calibrate.view_problem` finds unusable (corners on one line, board tiny in the
     image) are left out: their homography, which OpenCV's closed-form start needs, does not exist.
 
     Returns
@@ -266,7 +268,7 @@ def opencv_intrinsics(board: Board, views: Sequence[View], camera: Camera) -> Ca
 
 
 def mvcap_extrinsics(board: Board, views: Sequence[View], intrinsics: Rig, refine: bool) -> Rig:
-    """:func:`mvcap.bundle.calibrate_extrinsics`, world at the first camera."""
+    """:func:`mvcap.calibration.bundle.calibrate_extrinsics`, world at the first camera."""
     observations = [BoardObservation(view.camera, view.frame, view.ids, view.pixels) for view in views]
     cameras = {camera.name: camera for camera in intrinsics.cameras}
     with _quiet_logs():
@@ -276,7 +278,7 @@ def mvcap_extrinsics(board: Board, views: Sequence[View], intrinsics: Rig, refin
 def mvcap_own(board: Board, views: Sequence[View], truth: Rig, seed: int) -> Rig:
     """mvcap from the detections alone: view checks, intrinsics per camera, then extrinsics with intrinsics refined.
 
-    These are the stages :func:`mvcap.calibrate.calibrate_boards` runs after detecting the corners in images
+    These are the stages :func:`mvcap.calibration.calibrate.calibrate_boards` runs after detecting the corners in images
     (without its held-out frames for the metric check).
     """
     usable: list[View] = []
@@ -577,7 +579,8 @@ WHY = (
     "pays: refining 8 intrinsics per camera from these few poses multiplies "
     "its pose error several times over the fixed-intrinsics case (uncertainty in the data, chiefly the principal "
     "points, not a convergence failure: starting from the true intrinsics does not help), and its own intrinsic "
-    "stage (`mvcap.calibrate.calibrate_intrinsics`, with its k3 hold-out check) is the slowest part of `mvcap own`."
+    "stage (`mvcap.calibration.calibrate.calibrate_intrinsics`, with its k3 hold-out check) is the slowest part of "
+    "`mvcap own`."
 )
 
 

@@ -13,7 +13,7 @@ for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from mvcap.hand import JOINT_LIMITS, HandModel, finger_forward_kinematics, forward_kinematics  # noqa: E402
+from mvcap.hand.model import JOINT_LIMITS, HandModel, finger_forward_kinematics, forward_kinematics  # noqa: E402
 
 from _report import machine, median_time, table, update_section  # noqa: E402
 

@@ -1,8 +1,8 @@
-"""Why the GA inverse kinematics is a compiled kernel: the same GA in vectorised numpy against mvcap.ik_ga.
+"""Why the GA inverse kinematics is a compiled kernel: the same GA in vectorised numpy against mvcap.hand.ik_ga.
 
 Both run the GA of one L step on one frame: five fingers, population 32, 40 generations, 8-bit Gray-coded angles,
 binary tournament selection, uniform crossover, bit-flip mutation, 2 elites. The numpy version evaluates the whole
-population of all five fingers in one call per generation (mvcap.hand.finger_forward_kinematics in float32, the
+population of all five fingers in one call per generation (mvcap.hand.model.finger_forward_kinematics in float32, the
 fastest form of the model) and does selection, crossover and mutation with array operations; it has no early stop,
 so the kernel is run with the same fixed 40 generations (patience above the generation count).
 
@@ -19,8 +19,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, finger_forward_kinematics, forward_kinematics
-from mvcap.ik_ga import ik_ga
+from mvcap.hand.ik_ga import ik_ga
+from mvcap.hand.model import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, finger_forward_kinematics, forward_kinematics
 
 from _report import machine, median_time, table, update_section
 
@@ -83,7 +83,7 @@ def main() -> None:
     rows = [
         ["numpy, whole population per call", f"{numpy_time * 1e3:.2f}", f"{numpy_spread * 1e3:.2f}",
          f"{numpy_error:.2f}"],
-        ["compiled kernel (mvcap.ik_ga, numba)", f"{kernel_time * 1e3:.3f}", f"{kernel_spread * 1e3:.3f}",
+        ["compiled kernel (mvcap.hand.ik_ga, numba)", f"{kernel_time * 1e3:.3f}", f"{kernel_spread * 1e3:.3f}",
          f"{kernel_error:.2f}"],
     ]
     text = (

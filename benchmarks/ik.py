@@ -48,14 +48,15 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from mvcap.camera import Rig, load_rig  # noqa: E402
 from mvcap.files import atomic_path  # noqa: E402
-from mvcap.hand import FINGERS, JOINT_NAMES, HandModel, forward_kinematics  # noqa: E402
-from mvcap.mcap_io import McapReader  # noqa: E402
-from mvcap.pipeline import RunSummary, load_pipeline, process_session  # noqa: E402
-from mvcap.session import Session, TruthFrame  # noqa: E402
-from mvcap.simulate import SimulationConfig, simulate_session  # noqa: E402
-from mvcap.stages import HAND_MODEL, POINTS3D, STAGE_CLASSES, StageContext, hand_model_from_batch  # noqa: E402
+from mvcap.formats.mcap_io import McapReader  # noqa: E402
+from mvcap.formats.rig_io import load_rig  # noqa: E402
+from mvcap.formats.session import Session, TruthFrame  # noqa: E402
+from mvcap.geometry.camera import Rig  # noqa: E402
+from mvcap.hand.model import FINGERS, JOINT_NAMES, HandModel, forward_kinematics  # noqa: E402
+from mvcap.pipeline.runner import RunSummary, load_pipeline, process_session  # noqa: E402
+from mvcap.pipeline.stages import HAND_MODEL, POINTS3D, STAGE_CLASSES, StageContext, hand_model_from_batch  # noqa: E402
+from mvcap.sim.simulate import SimulationConfig, simulate_session  # noqa: E402
 
 from _report import machine, table, update_section  # noqa: E402
 

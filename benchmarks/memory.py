@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from mvcap.simulate import SimulationConfig, simulate_session
+from mvcap.sim.simulate import SimulationConfig, simulate_session
 
 from _report import machine, table, update_section
 
@@ -24,7 +24,7 @@ LENGTHS = (300, 3000, 9000)
 # forked parent, which here has just simulated the session and would be measured instead.
 CHILD = """
 import sys
-from mvcap.pipeline import load_pipeline, process_session
+from mvcap.pipeline.runner import load_pipeline, process_session
 process_session(sys.argv[1], sys.argv[2], load_pipeline(sys.argv[3]), show_progress=False)
 print(next(line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM:")))
 """

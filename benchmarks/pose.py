@@ -4,7 +4,7 @@
   (3-10 cm away), 0..60 %, observed = true keypoints + ~1 mm 3D noise (1 px at ~0.8 m).
 * Out-of-date model (the paper's experiment): the model's joint angles are all 0 while index, middle and
   ring finger flex and abduct by a growing amplitude.
-* Timing of :func:`mvcap.pose.lms_rigid` for one frame (N = 21) with the default 35 and with 200 subsets.
+* Timing of :func:`mvcap.geometry.pose.lms_rigid` for one frame (N = 21) with the default 35 and with 200 subsets.
 
 Run: ``python benchmarks/pose.py``; prints a table, writes ``benchmarks/pose_breakdown.png`` and
 ``benchmarks/pose_model_out_of_date.png`` and refreshes the ``pose`` section of benchmarks/results.md.
@@ -27,9 +27,10 @@ import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from mvcap.files import atomic_path  # noqa: E402
-from mvcap.hand import JOINT_LIMITS, HandModel, forward_kinematics  # noqa: E402
-from mvcap.pose import lms_palm_pose, lms_rigid, ls_palm_pose  # noqa: E402
-from mvcap.simulate import WORKSPACE_CENTER  # noqa: E402
+from mvcap.geometry.pose import lms_rigid  # noqa: E402
+from mvcap.hand.model import JOINT_LIMITS, HandModel, forward_kinematics  # noqa: E402
+from mvcap.hand.palm_pose import lms_palm_pose, ls_palm_pose  # noqa: E402
+from mvcap.sim.simulate import WORKSPACE_CENTER  # noqa: E402
 
 from _report import machine, median_time, table, update_section  # noqa: E402
 

@@ -28,10 +28,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2
 import numpy as np
 
-from mvcap.hand import BONES, KEYPOINT_NAMES
-from mvcap.mcap_io import McapReader
-from mvcap.replay import read_run_topic
-from mvcap.session import Session
+from mvcap.formats.mcap_io import McapReader
+from mvcap.formats.session import Session
+from mvcap.hand.model import BONES, KEYPOINT_NAMES
+from mvcap.pipeline.replay import read_run_topic
 
 from _report import machine, table, update_section
 

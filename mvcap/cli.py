@@ -31,7 +31,7 @@ def _log_path_beside(output: Path) -> Path:
 def _load_calib(path: Path | None):
     if path is None:
         return None
-    from mvcap.camera import load_rig
+    from mvcap.formats.rig_io import load_rig
 
     return load_rig(path)
 
@@ -71,7 +71,7 @@ def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
-    from mvcap.calibrate import board_from_cli, calibrate_boards
+    from mvcap.calibration.calibrate import board_from_cli, calibrate_boards
 
     flags = (args.type, args.squares, args.square_length, args.marker_length, args.dictionary, args.inner_corners)
     board = board_from_cli(args.type, args.squares, args.square_length, args.marker_length, args.dictionary,
@@ -90,7 +90,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
 
 
 def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
-    from mvcap.simulate import SimulationConfig
+    from mvcap.sim.simulate import SimulationConfig
 
     defaults = SimulationConfig()
     parser = subparsers.add_parser(
@@ -126,7 +126,7 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
 
 def _run_simulate(args: argparse.Namespace) -> int:
     from mvcap.progress import log_to_file
-    from mvcap.simulate import SimulationConfig, simulate_session
+    from mvcap.sim.simulate import SimulationConfig, simulate_session
 
     rig = _load_calib(args.rig)
     if rig is not None and args.cameras is not None and args.cameras != len(rig):
@@ -185,9 +185,9 @@ def _add_simulate_boards(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate_boards(args: argparse.Namespace) -> int:
-    from mvcap.board import SAMPLE_BOARD, load_board
-    from mvcap.board_render import render_boards
+    from mvcap.calibration.board import SAMPLE_BOARD, load_board
     from mvcap.progress import log_to_file
+    from mvcap.sim.boards import render_boards
 
     rig = _load_calib(args.rig)
     board = load_board(args.board) if args.board else SAMPLE_BOARD
@@ -220,7 +220,7 @@ def _add_info(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_info(args: argparse.Namespace) -> int:
-    from mvcap.session import format_info, session_info
+    from mvcap.formats.session import format_info, session_info
 
     info = session_info(args.session, calib=_load_calib(args.calib))
     print(json.dumps(info.to_dict(), indent=2) if args.json else format_info(info))
@@ -269,7 +269,7 @@ def _session_files(paths: Sequence[Path]) -> list[Path]:
 
 
 def _process_one(session: Path, run_dir: Path | None, args: argparse.Namespace, show_progress: bool):
-    from mvcap.pipeline import RunSummary, default_run_dir, process_session
+    from mvcap.pipeline.runner import RunSummary, default_run_dir, process_session
 
     try:
         return process_session(session, run_dir, _pipeline_for(session, args), _load_calib(args.calib), args.force,
@@ -279,14 +279,15 @@ def _process_one(session: Path, run_dir: Path | None, args: argparse.Namespace, 
 
 
 def _camera_topics(args: argparse.Namespace) -> dict[str, str] | None:
-    from mvcap.ros2 import parse_camera_topics
+    from mvcap.formats.ros2 import parse_camera_topics
 
     return parse_camera_topics(args.camera_topic) or None
 
 
 def _pipeline_for(session: Path, args: argparse.Namespace):
     """The --pipeline, or the default for the input's content, with --hand and the --set overrides."""
-    from mvcap.pipeline import DEFAULT_PIPELINE, default_pipeline_path, load_pipeline, with_overrides
+    from mvcap.pipeline.definition import DEFAULT_PIPELINE, with_overrides
+    from mvcap.pipeline.runner import default_pipeline_path, load_pipeline
 
     path = args.pipeline or default_pipeline_path(session)
     if path != DEFAULT_PIPELINE and args.pipeline is None:
@@ -300,7 +301,7 @@ def _run_process(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise MvcapError(f"-j/--jobs must be at least 1, got {args.jobs}")
     if len(sessions) == 1:
-        from mvcap.pipeline import process_session
+        from mvcap.pipeline.runner import process_session
 
         summary = process_session(sessions[0], args.output, _pipeline_for(sessions[0], args), _load_calib(args.calib),
                                   args.force, camera_topics=_camera_topics(args))
@@ -398,7 +399,7 @@ def _add_calib_options(parser: argparse.ArgumentParser, format_flag: str) -> Non
 
 
 def _foreign_calibration(paths: Sequence[Path], args: argparse.Namespace):
-    from mvcap.calib_import import ForeignCalibration, parse_image_size, parse_unit
+    from mvcap.formats.calib_import import ForeignCalibration, parse_image_size, parse_unit
 
     return ForeignCalibration(tuple(paths), fmt=args.calib_format,
                               unit=None if args.unit is None else parse_unit(args.unit),
@@ -406,8 +407,8 @@ def _foreign_calibration(paths: Sequence[Path], args: argparse.Namespace):
 
 
 def _run_import_videos(args: argparse.Namespace) -> int:
+    from mvcap.formats.video_import import import_videos
     from mvcap.progress import log_to_file
-    from mvcap.video_import import import_videos
 
     with log_to_file(_log_path_beside(args.output)):
         summary = import_videos(args.inputs, _foreign_calibration(args.calib, args), args.output, fps=args.fps,
@@ -418,7 +419,7 @@ def _run_import_videos(args: argparse.Namespace) -> int:
 
 
 def _run_import_calib(args: argparse.Namespace) -> int:
-    from mvcap.camera import save_rig
+    from mvcap.formats.rig_io import save_rig
 
     rig = _foreign_calibration(args.files, args).to_rig()
     save_rig(rig, args.output)
@@ -427,8 +428,8 @@ def _run_import_calib(args: argparse.Namespace) -> int:
 
 
 def _run_import_ros2(args: argparse.Namespace) -> int:
+    from mvcap.formats.ros2 import convert_ros2_bag, parse_camera_topics
     from mvcap.progress import log_to_file
-    from mvcap.ros2 import convert_ros2_bag, parse_camera_topics
 
     with log_to_file(_log_path_beside(args.output)):
         summary = convert_ros2_bag(
@@ -456,7 +457,7 @@ def _add_models(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_models_fetch(args: argparse.Namespace) -> int:
-    from mvcap.models import fetch_hand_model
+    from mvcap.detection.models import fetch_hand_model
 
     print(fetch_hand_model(args.dir, wheel=args.wheel))
     return 0
@@ -482,7 +483,7 @@ def _add_replay(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from mvcap.replay import replay_run
+    from mvcap.pipeline.replay import replay_run
 
     summary = replay_run(args.run, args.stage, args.overrides, args.output, args.only)
     print(summary)
@@ -509,7 +510,7 @@ def _add_diff(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_diff(args: argparse.Namespace) -> int:
-    from mvcap.diff import diff_files, format_report
+    from mvcap.pipeline.diff import diff_files, format_report
 
     report = diff_files(args.a, args.b, topics=args.topics, atol=args.atol)
     print(json.dumps(report.to_dict(), indent=2) if args.json else format_report(report))

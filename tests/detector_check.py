@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from mvcap.models import ModelNotFoundError, hand_model_path
+from mvcap.detection.models import ModelNotFoundError, hand_model_path
 
 
 def require_hand_detector() -> None:

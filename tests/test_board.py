@@ -1,4 +1,4 @@
-"""Tests of mvcap.board: the board.yaml definition, validation, object points and detection."""
+"""Tests of mvcap.calibration.board: the board.yaml definition, validation, object points and detection."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from mvcap.board import (
+from mvcap.calibration.board import (
     SAMPLE_BOARD,
     Board,
     BoardError,

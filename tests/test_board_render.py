@@ -1,4 +1,4 @@
-"""Tests of mvcap.board_render: physically exact synthetic board images and calibration data sets."""
+"""Tests of mvcap.sim.boards: physically exact synthetic board images and calibration data sets."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import yaml
 
-from mvcap.board import SAMPLE_BOARD, Board, BoardError, detect_corners, load_board
-from mvcap.board_render import (
+from mvcap.calibration.board import SAMPLE_BOARD, Board, BoardError, detect_corners, load_board
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.sim.boards import (
     MAX_VIEW_ANGLE_DEG,
     _render_coverage,
     board_texture,
@@ -24,7 +25,6 @@ from mvcap.board_render import (
     view_angle_deg,
     visible_corners,
 )
-from mvcap.camera import Camera, Rig
 
 WIDTH, HEIGHT = 640, 480
 CHESSBOARD = Board(type="chessboard", inner_corners=(6, 4), square_length=0.04)

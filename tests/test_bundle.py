@@ -1,4 +1,4 @@
-"""Tests of mvcap.bundle: camera graph, initialisation and bundle adjustment of a multi-camera rig.
+"""Tests of mvcap.calibration.bundle: camera graph, initialisation and bundle adjustment of a multi-camera rig.
 
 Synthetic views project the board corners of sampled board poses into the sample rig
 (calib/sample_rig_truth.yaml) and add isotropic Gaussian noise with an RMS 2D error of
@@ -16,9 +16,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.board import SAMPLE_BOARD, Board, detect_corners, load_board
-from mvcap.board_render import sample_board_poses, true_corner_pixels, visible_corners
-from mvcap.bundle import (
+from mvcap.calibration.board import SAMPLE_BOARD, Board, detect_corners, load_board
+from mvcap.calibration.bundle import (
     BoardObservation,
     BundleError,
     CalibrationGraphError,
@@ -27,7 +26,9 @@ from mvcap.bundle import (
     camera_graph,
     loss_weights,
 )
-from mvcap.camera import Camera, Rig, load_rig
+from mvcap.formats.rig_io import load_rig
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.sim.boards import sample_board_poses, true_corner_pixels, visible_corners
 
 ROOT = Path(__file__).resolve().parents[1]
 TRUE_RIG = load_rig(ROOT / "calib" / "sample_rig_truth.yaml")

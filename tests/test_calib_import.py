@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.calib_import import (
+from mvcap.errors import MvcapError
+from mvcap.formats.calib_import import (
     CalibrationImportError,
     ForeignCalibration,
     detect_format,
@@ -17,8 +18,8 @@ from mvcap.calib_import import (
     parse_image_size,
     parse_unit,
 )
-from mvcap.camera import Camera, Rig, load_rig, save_anipose, save_rig
-from mvcap.errors import MvcapError
+from mvcap.formats.rig_io import load_rig, save_anipose, save_rig
+from mvcap.geometry.camera import Camera, Rig
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 HANDPOSE3D = SHARED_DATA / "handpose3d_stereo_hands" / "camera_parameters"

@@ -1,6 +1,6 @@
-"""Tests of mvcap.calibrate: ``mvcap calibrate boards/`` from inputs to outputs.
+"""Tests of mvcap.calibration.calibrate: ``mvcap calibrate boards/`` from inputs to outputs.
 
-The synthetic data sets are rendered here with :mod:`mvcap.board_render` (640 x 480, exact projection plus
+The synthetic data sets are rendered here with :mod:`mvcap.sim.boards` (640 x 480, exact projection plus
 blur and noise), so the true rig is known. Their tolerances scale the issue's targets for the 1280 x 720
 sample (1 mm, 0.05 deg, 0.2 %) by two: half the focal length doubles the angular size of the same corner
 noise, and half the board poses raise the error by about sqrt(2) again.
@@ -18,9 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from mvcap.board import Board, BoardError, save_board
-from mvcap.board_render import render_view, sample_board_poses, true_corner_pixels, visible_corners
-from mvcap.calibrate import (
+from mvcap.calibration.board import Board, BoardError, save_board
+from mvcap.calibration.calibrate import (
     BOARD_SCENE_TOPIC,
     REPORT_TOPIC,
     CalibrationInputError,
@@ -37,9 +36,11 @@ from mvcap.calibrate import (
     resolve_symmetric_orderings,
     select_frames,
 )
-from mvcap.camera import Camera, Rig, load_anipose, load_rig
 from mvcap.errors import MvcapError
-from mvcap.mcap_io import McapReader
+from mvcap.formats.mcap_io import McapReader
+from mvcap.formats.rig_io import load_anipose, load_rig
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.sim.boards import render_view, sample_board_poses, true_corner_pixels, visible_corners
 from tests.foxglove_check import foxglove_read_check
 
 REPO = Path(__file__).resolve().parents[1]
@@ -248,7 +249,7 @@ def test_known_intrinsics_board_origin_and_anipose(plain_set: tuple[Path, Rig], 
     for index, camera in enumerate(truth.cameras):
         if records[camera.name][frame].status == "calibration":
             pixels[:, index] = true_corner_pixels(camera, BOARD, poses[frame])
-    from mvcap.triangulation import triangulate_rig
+    from mvcap.geometry.triangulation import triangulate_rig
 
     corners = triangulate_rig(report.rig, pixels)
     expected = BOARD.object_points() * [1, -1, -1]  # a half turn about x: z out of the printed face
@@ -289,7 +290,8 @@ def test_real_stereo_chessboard(tmp_path: Path) -> None:
     """OpenCV's stereo sample: intrinsic RMS and the baseline OpenCV's stereoCalibrate gets on the same corners.
 
     SOURCE.md's reference (RMS 0.4088 / 0.4587 px, baseline 83.6 mm) used findChessboardCorners with an 11 x 11
-    cornerSubPix window, which misplaces several edge corners per image by 1-7 px; mvcap.board.detect_corners
+    cornerSubPix window, which misplaces several edge corners per image by 1-7 px;
+    mvcap.calibration.board.detect_corners
     (findChessboardCornersSB) fits with RMS 0.24 px, and on its corners OpenCV's own stereoCalibrate gives
     82.9 mm. Both baselines predict held-out board squares equally well (leave-one-out mean error -0.04 % and
     +0.03 %), so the detector, not the calibration, makes the 0.7 mm difference. The classic corners of
@@ -704,10 +706,10 @@ def test_bad_output_and_intrinsics(plain_set: tuple[Path, Rig], tmp_path: Path) 
 
 def test_a_view_without_a_fittable_pose_is_rejected_not_fatal() -> None:
     """One degenerate view (all corners at one pixel, so no pose) must not sink the camera's intrinsics."""
-    from mvcap.board import SAMPLE_BOARD
-    from mvcap.board_render import sample_board_poses
-    from mvcap.calibrate import ViewDetection, calibrate_intrinsics
-    from mvcap.camera import load_rig
+    from mvcap.calibration.board import SAMPLE_BOARD
+    from mvcap.calibration.calibrate import ViewDetection, calibrate_intrinsics
+    from mvcap.formats.rig_io import load_rig
+    from mvcap.sim.boards import sample_board_poses
 
     camera = load_rig(REPO / "calib" / "sample_rig_truth.yaml")["cam0"]
     objects = SAMPLE_BOARD.object_points()

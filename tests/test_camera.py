@@ -8,16 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.camera import (
-    CalibrationError,
-    Camera,
-    Rig,
-    load_anipose,
-    load_rig,
-    rig_from_dict,
-    save_anipose,
-    save_rig,
-)
+from mvcap.formats.rig_io import load_anipose, load_rig, rig_from_dict, save_anipose, save_rig
+from mvcap.geometry.camera import CalibrationError, Camera, Rig
 
 
 def look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -63,7 +63,7 @@ def test_info_on_bad_files(tmp_path: Path):
 
 
 def test_info_on_a_session_without_cameras(tmp_path: Path):
-    from mvcap.mcap_io import McapWriter
+    from mvcap.formats.mcap_io import McapWriter
 
     path = tmp_path / "nocams.mcap"
     with McapWriter(path) as writer:

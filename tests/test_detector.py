@@ -10,9 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.calib_import import import_calibration
-from mvcap.camera import Rig
-from mvcap.detector import (
+from mvcap.detection.landmarker import (
     DEFAULT_MAX_DISTANCE_PX,
     Detections,
     DetectorError,
@@ -22,8 +20,10 @@ from mvcap.detector import (
     keypoint_distances,
     select_hand,
 )
-from mvcap.models import ModelNotFoundError
-from mvcap.triangulation import extrinsic_matrices, normalized_observations, triangulate_dlt
+from mvcap.detection.models import ModelNotFoundError
+from mvcap.formats.calib_import import import_calibration
+from mvcap.geometry.camera import Rig
+from mvcap.geometry.triangulation import extrinsic_matrices, normalized_observations, triangulate_dlt
 from tests.detector_check import require_hand_detector
 
 # --------------------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Tests of mvcap.diff: pairing rules, exact statistics of constructed differences, bounded memory, errors."""
+"""Tests of mvcap.pipeline.diff: pairing rules, exact statistics of constructed differences, bounded memory, errors."""
 
 from __future__ import annotations
 
@@ -26,7 +26,9 @@ from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from mvcap.diff import (
+from mvcap.errors import MvcapError
+from mvcap.formats.mcap_io import McapWriter
+from mvcap.pipeline.diff import (
     MAX_LISTED_KEYS,
     MEDIAN_EXACT_LIMIT,
     MEDIAN_RELATIVE_ERROR,
@@ -37,8 +39,6 @@ from mvcap.diff import (
     diff_files,
     format_report,
 )
-from mvcap.errors import MvcapError
-from mvcap.mcap_io import McapWriter
 
 FRAMES = 12
 T0 = 1_700_000_000_000_000_000
@@ -636,7 +636,7 @@ def test_vectorised_and_leaf_walks_agree(tmp_path: Path, monkeypatch: pytest.Mon
                 writer.write_json("/v", "mvcap.V", ANY_SCHEMA,
                                   {"frame": frame, **{f"l{kind}": random_list(kind) for kind in range(3)}}, frame)
     fast = topic(diff_files(tmp_path / "a.mcap", tmp_path / "b.mcap", atol=0.5), "/v")
-    monkeypatch.setattr("mvcap.diff._ARRAY_MIN_LENGTH", 10**9)
+    monkeypatch.setattr("mvcap.pipeline.diff._ARRAY_MIN_LENGTH", 10**9)
     slow = topic(diff_files(tmp_path / "a.mcap", tmp_path / "b.mcap", atol=0.5), "/v")
     fields = ("leaves_compared", "max_abs_diff", "median_abs_diff", "leaves_over_atol", "differing_keys",
               "null_vs_value", "missing_fields", "value_mismatches")

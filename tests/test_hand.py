@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import (
+from mvcap.hand.model import (
     BONES,
     DIP_PIP_RATIO,
     FINGER_KEYPOINTS,

@@ -8,7 +8,8 @@ import scipy.optimize
 from scipy.optimize import OptimizeResult
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import (
+from mvcap.hand.ik_lm import FINGERTIP_KEYPOINTS, finger_jacobian, ik_lm
+from mvcap.hand.model import (
     DIP_PIP_RATIO,
     FINGER_KEYPOINTS,
     JOINT_LIMITS,
@@ -18,9 +19,8 @@ from mvcap.hand import (
     forward_kinematics,
     within_limits,
 )
-from mvcap.ik import FINGERTIP_KEYPOINTS, finger_jacobian, ik_lm
-from mvcap.objective import hand_error
-from mvcap.pose import ls_palm_pose
+from mvcap.hand.objective import hand_error
+from mvcap.hand.palm_pose import ls_palm_pose
 
 MODEL = HandModel.default()
 

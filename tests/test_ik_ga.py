@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, forward_kinematics
-from mvcap.ik_ga import ik_ga
-from mvcap.objective import hand_error, unobserved_joints
+from mvcap.hand.ik_ga import ik_ga
+from mvcap.hand.model import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, forward_kinematics
+from mvcap.hand.objective import hand_error, unobserved_joints
 
 MODEL = HandModel.default()
 

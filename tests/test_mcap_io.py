@@ -1,4 +1,4 @@
-"""Tests of mvcap.mcap_io: deterministic atomic writing, guarded reading, error paths."""
+"""Tests of mvcap.formats.mcap_io: deterministic atomic writing, guarded reading, error paths."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from mcap.data_stream import RecordBuilder
 from mcap.records import Channel, Chunk, Footer, Header, Message, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
-from mvcap.mcap_io import (
+from mvcap.formats.mcap_io import (
     LIBRARY,
     MAGIC,
     MAX_RECORD_BYTES,

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from mvcap import models
-from mvcap.models import (
+from mvcap.detection import models
+from mvcap.detection.models import (
     HAND_MODEL_FILENAME,
     ModelError,
     ModelMember,

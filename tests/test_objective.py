@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, forward_kinematics
-from mvcap.objective import FitProblem, hand_error, hand_residuals, observation_weights, unobserved_joints
+from mvcap.geometry.rigid import observation_weights
+from mvcap.hand.model import FINGER_KEYPOINTS, JOINT_LIMITS, HandModel, forward_kinematics
+from mvcap.hand.objective import FitProblem, hand_error, hand_residuals, unobserved_joints
 
 MODEL = HandModel.default()
 

@@ -13,15 +13,18 @@ import numpy as np
 import pytest
 import yaml
 
-from mvcap import pipeline as pipeline_module
-from mvcap.camera import Rig, load_rig, save_rig
-from mvcap.hand import JOINT_NAMES, KEYPOINT_NAMES
-from mvcap.mcap_io import McapReader, decode_all
-from mvcap.pipeline import PipelineError, load_pipeline, pipeline_from_dict, process_session, with_overrides
-from mvcap.replay import replay_run
-from mvcap.session import SessionWriter
-from mvcap.simulate import SimulationConfig, simulate_session
-from mvcap.stages import csv_header, quaternions_to_matrices
+from mvcap.formats.mcap_io import McapReader, decode_all
+from mvcap.formats.rig_io import load_rig, save_rig
+from mvcap.formats.session import SessionWriter
+from mvcap.geometry.camera import Rig
+from mvcap.geometry.rotations import matrices_from_quaternions_xyzw
+from mvcap.hand.model import JOINT_NAMES, KEYPOINT_NAMES
+from mvcap.pipeline.definition import PipelineError, pipeline_from_dict, with_overrides
+from mvcap.pipeline.replay import replay_run
+from mvcap.pipeline.run_folder import file_sha256, run_is_up_to_date
+from mvcap.pipeline.runner import load_pipeline, process_session
+from mvcap.pipeline.stages import csv_header
+from mvcap.sim.simulate import SimulationConfig, simulate_session
 
 REPO = Path(__file__).resolve().parents[1]
 LS = REPO / "pipelines" / "hand_multicam_ls.yaml"
@@ -37,11 +40,7 @@ def session(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def run(session: Path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "small"
-    pipeline_module.BATCH_FRAMES, previous = 32, pipeline_module.BATCH_FRAMES  # several batches
-    try:
-        summary = process_session(session, out, load_pipeline(LS), show_progress=False)
-    finally:
-        pipeline_module.BATCH_FRAMES = previous
+    summary = process_session(session, out, load_pipeline(LS), show_progress=False, batch_frames=32)
     assert summary.frames_total == 90 and not summary.interrupted
     return out
 
@@ -124,7 +123,7 @@ def test_run_mcap_metadata_and_topics(run: Path, session: Path):
     assert metadata["pipeline"] == "hand_multicam_ls" and metadata["seed"] == "0"
     assert yaml.safe_load(metadata["pipeline_yaml"])["name"] == "hand_multicam_ls"
     assert len(metadata["config_hash"]) == 64 and metadata["mvcap_version"]
-    assert metadata["input_sha256"] == pipeline_module.file_sha256(session)
+    assert metadata["input_sha256"] == file_sha256(session)
     channels = {c.topic: c for c in reader.channels()}
     for topic in ("/sync/frames", "/keypoints2d/detections", "/undistort/points", "/triangulate/points3d",
                   "/pose/palm", "/ik/joints", "/solve/state", "/solve/iterations", "/metrics", "/hand/scene",
@@ -181,11 +180,7 @@ def test_error_never_increases_within_a_frame(run: Path):
 
 
 def test_same_input_same_bytes(run: Path, session: Path, tmp_path: Path):
-    pipeline_module.BATCH_FRAMES, previous = 32, pipeline_module.BATCH_FRAMES
-    try:
-        process_session(session, tmp_path / "again", load_pipeline(LS), show_progress=False)
-    finally:
-        pipeline_module.BATCH_FRAMES = previous
+    process_session(session, tmp_path / "again", load_pipeline(LS), show_progress=False, batch_frames=32)
     assert (tmp_path / "again" / "run.mcap").read_bytes() == (run / "run.mcap").read_bytes()
     assert (tmp_path / "again" / "hand.csv").read_bytes() == (run / "hand.csv").read_bytes()
 
@@ -194,7 +189,7 @@ def test_up_to_date_runs_are_skipped(run: Path, session: Path):
     summary = process_session(session, run, load_pipeline(LS), show_progress=False)
     assert summary.skipped
     changed = with_overrides(load_pipeline(LS), ["ik.max_nfev=99"])
-    assert not pipeline_module.run_is_up_to_date(run, pipeline_module.file_sha256(session), changed)
+    assert not run_is_up_to_date(run, file_sha256(session), changed)
 
 
 # ------------------------------------------------------------------------------------------- replay
@@ -236,7 +231,7 @@ def test_replay_refuses_stages_that_need_the_session(run: Path, tmp_path: Path):
 
 
 def test_interrupted_run_leaves_a_valid_closed_mcap(session: Path, tmp_path: Path, monkeypatch):
-    from mvcap import stages
+    from mvcap.pipeline import stages as stages
 
     calls = {"n": 0}
     original = stages.AlternatingSolveStage.process
@@ -248,8 +243,7 @@ def test_interrupted_run_leaves_a_valid_closed_mcap(session: Path, tmp_path: Pat
         return original(self, inputs)
 
     monkeypatch.setattr(stages.AlternatingSolveStage, "process", interrupting)
-    monkeypatch.setattr(pipeline_module, "BATCH_FRAMES", 32)
-    summary = process_session(session, tmp_path / "cut", load_pipeline(LS), show_progress=False)
+    summary = process_session(session, tmp_path / "cut", load_pipeline(LS), show_progress=False, batch_frames=32)
     assert summary.interrupted and summary.frames_total == 32
     assert decode_all(tmp_path / "cut" / "run.mcap") > 0
     states = list(McapReader(tmp_path / "cut" / "run.mcap").iter_messages(["/solve/state"]))
@@ -338,7 +332,7 @@ def test_keypoints_with_fewer_than_two_views_are_left_unsolved_and_counted(tmp_p
     config = SimulationConfig(n_frames=20, seed=5)
     simulate_session(sparse, config, rig=rig)
     # Keep only cam0 for the fingers: they then have one view each and cannot be triangulated.
-    from mvcap.session import Session
+    from mvcap.formats.session import Session
 
     source = Session.open(sparse)
     thinned = tmp_path / "thinned.mcap"
@@ -375,13 +369,13 @@ def test_many_sessions_in_parallel(tmp_path: Path, session: Path):
 
 def test_rotation_helpers_keep_nan_rows():
     q = np.array([[0.0, 0.0, 0.0, 1.0], [np.nan] * 4])
-    rotations = quaternions_to_matrices(q)
+    rotations = matrices_from_quaternions_xyzw(q)
     np.testing.assert_array_equal(rotations[0], np.eye(3))
     assert np.all(np.isnan(rotations[1]))
 
 
 def test_run_format_documents_every_topic_and_field():
-    from mvcap.stages import TOPICS
+    from mvcap.pipeline.stages import TOPICS
 
     text = (REPO / "docs" / "run-format.md").read_text()
     for spec in TOPICS.values():
@@ -391,8 +385,8 @@ def test_run_format_documents_every_topic_and_field():
 
 
 def test_hand_model_stage_measures_the_subject(run: Path):
-    from mvcap.hand import HandModel
-    from mvcap.stages import HAND_MODEL
+    from mvcap.hand.model import HandModel
+    from mvcap.pipeline.stages import HAND_MODEL
 
     [message] = [m for _, _, m in McapReader(run / "run.mcap").iter_messages([HAND_MODEL.topic])]
     measured = np.array(message["segments"])
@@ -403,7 +397,7 @@ def test_hand_model_stage_measures_the_subject(run: Path):
 
 
 def test_process_uses_a_calibration_made_by_mvcap_calibrate(tmp_path: Path):
-    from mvcap.calibrate import calibrate_boards
+    from mvcap.calibration.calibrate import calibrate_boards
 
     true_rig = load_rig(REPO / "calib" / "sample_rig_truth.yaml")  # the rig calib/boards was rendered from
     session = tmp_path / "sample_rig.mcap"

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import JOINT_LIMITS, PALM_KEYPOINTS, HandModel, forward_kinematics
-from mvcap.objective import hand_error
-from mvcap.pose import fit_rigid, ls_palm_pose
+from mvcap.geometry.rigid import fit_rigid
+from mvcap.hand.model import JOINT_LIMITS, PALM_KEYPOINTS, HandModel, forward_kinematics
+from mvcap.hand.objective import hand_error
+from mvcap.hand.palm_pose import ls_palm_pose
 
 MODEL = HandModel.default()
 

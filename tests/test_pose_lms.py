@@ -6,19 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import JOINT_LIMITS, PALM_KEYPOINTS, HandModel, forward_kinematics
-from mvcap.pose import (
-    PoseError,
-    _kabsch_triples,
-    fit_rigid,
-    haralick_pose,
-    lms_palm_pose,
-    lms_pose_2d,
-    lms_rigid,
-    ls_palm_pose,
-    required_subsets,
-)
-from mvcap.simulate import WORKSPACE_CENTER, make_rig
+from mvcap.geometry.pose import PoseError, fit_rigid_triples, haralick_pose, lms_pose_2d, lms_rigid, required_subsets
+from mvcap.geometry.rigid import fit_rigid
+from mvcap.hand.model import JOINT_LIMITS, PALM_KEYPOINTS, HandModel, forward_kinematics
+from mvcap.hand.palm_pose import lms_palm_pose, ls_palm_pose
+from mvcap.sim.simulate import WORKSPACE_CENTER, make_rig
 
 HAND = HandModel.default()
 #: 1 px at 0.8 m with a ~800 px focal length is ~1 mm; per axis 1 mm / sqrt(3).
@@ -53,7 +45,7 @@ def test_triple_fits_equal_the_svd_solution():
     rotation = Rotation.random(300, random_state=0).as_matrix()
     observed = np.einsum("sij,snj->sni", rotation, model) + rng.normal(size=(300, 1, 3))
     observed += rng.normal(0.0, 0.3, observed.shape)  # far from exact, so the LS optimum is non-trivial
-    fast_rotation, fast_translation = _kabsch_triples(model, observed)
+    fast_rotation, fast_translation = fit_rigid_triples(model, observed)
     svd_rotation, svd_translation = fit_rigid(model, observed)
     np.testing.assert_allclose(fast_rotation.transpose(2, 0, 1), svd_rotation, atol=1e-12)
     np.testing.assert_allclose(fast_translation.T, svd_translation, atol=1e-12)

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from mvcap.camera import load_rig
-from mvcap.hand import BONES
-from mvcap.mcap_io import McapReader
-from mvcap.replay import read_run_topic, replay_run
-from mvcap.ros2 import ROS2_MSGDEFS
-from mvcap.session import Session
+from mvcap.formats.mcap_io import McapReader
+from mvcap.formats.rig_io import load_rig
+from mvcap.formats.ros2 import ROS2_MSGDEFS
+from mvcap.formats.session import Session
+from mvcap.hand.model import BONES
+from mvcap.pipeline.replay import read_run_topic, replay_run
 from tests.detector_check import require_hand_detector
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "handpose3d_stereo_hands"
@@ -85,7 +85,7 @@ def test_replay_from_triangulation_uses_the_recorded_detections(real_run, tmp_pa
     def no_detector(*args, **kwargs):
         raise AssertionError("the detector must not run in a replay from triangulate")
 
-    monkeypatch.setattr("mvcap.detector.HandDetector", no_detector)
+    monkeypatch.setattr("mvcap.detection.landmarker.HandDetector", no_detector)
     replay_run(run / "run.mcap", "triangulate", run_dir=tmp_path / "replay", show_progress=False)
     for topic in ("/keypoints2d/detections", "/triangulate/points3d", "/solve/state"):
         recorded = [m.data for _, _, m in McapReader(run / "run.mcap").iter_raw([topic])]

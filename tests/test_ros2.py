@@ -1,4 +1,4 @@
-"""Tests of mvcap.ros2: ROS 2 bags (MCAP storage) as image sources and their conversion to sessions."""
+"""Tests of mvcap.formats.ros2: ROS 2 bags (MCAP storage) as image sources and their conversion to sessions."""
 
 from __future__ import annotations
 
@@ -13,8 +13,7 @@ import pytest
 from mcap.writer import Writer as PlainMcapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from mvcap.camera import Camera, Rig
-from mvcap.ros2 import (
+from mvcap.formats.ros2 import (
     CAMERA_INFO_SCHEMA,
     COMPRESSED_IMAGE_SCHEMA,
     IMAGE_SCHEMA,
@@ -31,7 +30,8 @@ from mvcap.ros2 import (
     parse_camera_topics,
     raw_image_to_array,
 )
-from mvcap.session import Session, SessionWriter
+from mvcap.formats.session import Session, SessionWriter
+from mvcap.geometry.camera import Camera, Rig
 
 PERIOD_NS = 33_333_333  # 30 fps
 START_NS = 1_700_000_000 * 10**9  # Unix-epoch-like stamps
@@ -96,7 +96,7 @@ def jpeg(frame: int, camera: int) -> bytes:
 
 
 class BagWriter:
-    """A ROS 2 bag written with mcap_ros2's writer and the message definitions of mvcap.ros2."""
+    """A ROS 2 bag written with mcap_ros2's writer and the message definitions of mvcap.formats.ros2."""
 
     def __init__(self, writer: Ros2Writer) -> None:
         self.writer = writer
@@ -610,8 +610,8 @@ def test_is_ros2_bag(tmp_path: Path) -> None:
 
 
 def test_simulated_session_through_a_bag(tmp_path: Path) -> None:
-    from mvcap.simulate import SimulationConfig, simulate_session
-    from mvcap.simulate import make_rig as make_simulated_rig
+    from mvcap.sim.simulate import SimulationConfig, simulate_session
+    from mvcap.sim.simulate import make_rig as make_simulated_rig
 
     rig = make_simulated_rig(2, image_size=(160, 120), seed=3)
     config = SimulationConfig(n_cameras=2, n_frames=6, seed=3, images=True)

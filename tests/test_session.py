@@ -1,4 +1,4 @@
-"""Tests of mvcap.session: the session format round trip, frame grouping, --calib, errors, info."""
+"""Tests of mvcap.formats.session: the session format round trip, frame grouping, --calib, errors, info."""
 
 from __future__ import annotations
 
@@ -12,10 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.camera import Camera, Rig
-from mvcap.hand import JOINT_LIMITS, KEYPOINT_NAMES
-from mvcap.mcap_io import McapReader, McapWriter, decode_all
-from mvcap.session import (
+from mvcap.formats.mcap_io import McapReader, McapWriter, decode_all
+from mvcap.formats.session import (
     JSON_SCHEMAS,
     KEYPOINTS2D_SCHEMA,
     METADATA_NAME,
@@ -25,10 +23,12 @@ from mvcap.session import (
     format_info,
     group_frames,
     iter_groups,
-    matrix_to_quaternion,
-    quaternion_to_matrix,
+    matrix_from_quaternion_xyzw,
+    quaternion_xyzw_from_matrix,
     session_info,
 )
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.hand.model import JOINT_LIMITS, KEYPOINT_NAMES
 
 PERIOD_NS = 33_333_333  # 30 fps
 START_NS = 1_700_000_000 * 10**9  # a Unix-epoch-like start, so float64 seconds would lose precision
@@ -155,7 +155,7 @@ def test_calibration_messages_follow_foxglove_conventions(tmp_path: Path) -> Non
     assert transform.parent_frame_id == "world"
     # p_world = R_wc p_cam + centre: the camera's optical axis (0, 0, 1) in world coordinates is R^T e_z.
     q = [transform.rotation.x, transform.rotation.y, transform.rotation.z, transform.rotation.w]
-    np.testing.assert_allclose(quaternion_to_matrix(q) @ [0, 0, 1], rig["side"].R.T @ [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(matrix_from_quaternion_xyzw(q) @ [0, 0, 1], rig["side"].R.T @ [0, 0, 1], atol=1e-12)
     centre = [transform.translation.x, transform.translation.y, transform.translation.z]
     np.testing.assert_allclose(centre, rig["side"].center, atol=1e-12)
 
@@ -301,11 +301,11 @@ def test_quaternion_round_trip_including_half_turns() -> None:
     vectors = rng.normal(size=(200, 3))
     vectors[:50] *= np.pi / np.linalg.norm(vectors[:50], axis=1, keepdims=True)  # half turns: trace = -1
     matrices = np.stack([rotation(list(v)) for v in vectors])
-    quaternions = matrix_to_quaternion(matrices)
+    quaternions = quaternion_xyzw_from_matrix(matrices)
     assert np.all(quaternions[:, 3] >= 0)
     np.testing.assert_allclose(np.linalg.norm(quaternions, axis=1), 1, atol=1e-15)
-    np.testing.assert_allclose(quaternion_to_matrix(quaternions), matrices, rtol=0, atol=1e-14)
-    np.testing.assert_array_equal(matrix_to_quaternion(np.eye(3)), [0, 0, 0, 1])
+    np.testing.assert_allclose(matrix_from_quaternion_xyzw(quaternions), matrices, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(quaternion_xyzw_from_matrix(np.eye(3)), [0, 0, 0, 1])
 
 
 def camera_times(

@@ -11,15 +11,16 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.camera import Camera, Rig, load_rig
-from mvcap.hand import (
+from mvcap.formats.rig_io import load_rig
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.hand.model import (
     FINGER_KEYPOINTS,
     JOINT_NAMES,
     HandModel,
     forward_kinematics,
     within_limits,
 )
-from mvcap.simulate import (
+from mvcap.sim.simulate import (
     EPOCH_NS,
     HARD_STRETCH_FRAMES,
     WORKSPACE_CENTER,
@@ -41,9 +42,9 @@ from mvcap.simulate import (
 REPO = Path(__file__).resolve().parents[1]
 HAND = HandModel.default()
 RIG = make_rig(4, seed=0)
-HAS_SESSION = importlib.util.find_spec("mvcap.session") is not None
+HAS_SESSION = importlib.util.find_spec("mvcap.formats.session") is not None
 needs_session = pytest.mark.skipif(
-    not HAS_SESSION, reason="mvcap.session (the file format) is not in the tree yet"
+    not HAS_SESSION, reason="mvcap.formats.session (the file format) is not in the tree yet"
 )
 
 FLEX = np.array([JOINT_NAMES.index(f"{finger}_{joint}") for finger in ("index", "middle", "ring", "pinky")
@@ -413,7 +414,7 @@ def test_same_config_gives_identical_bytes(tmp_path):
 
 @needs_session
 def test_session_round_trip(tmp_path):
-    from mvcap.session import Session
+    from mvcap.formats.session import Session
 
     config = SimulationConfig(n_cameras=3, n_frames=20, images=True, noise_px=2.0, outlier_fraction=0.1)
     path = tmp_path / "session.mcap"

@@ -11,14 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvcap.camera import load_rig
-from mvcap.hand import FINGER_KEYPOINTS, JOINT_NAMES, HandModel
-from mvcap.mcap_io import McapReader
-from mvcap.pipeline import load_pipeline, process_session, with_overrides
-from mvcap.replay import replay_run
-from mvcap.session import Session
-from mvcap.simulate import SimulationConfig, simulate_session
-from mvcap.stages import STAGE_CLASSES, StageContext
+from mvcap.formats.mcap_io import McapReader
+from mvcap.formats.rig_io import load_rig
+from mvcap.formats.session import Session
+from mvcap.hand.model import FINGER_KEYPOINTS, JOINT_NAMES, HandModel
+from mvcap.pipeline.definition import with_overrides
+from mvcap.pipeline.replay import replay_run
+from mvcap.pipeline.runner import load_pipeline, process_session
+from mvcap.pipeline.stages import STAGE_CLASSES, StageContext
+from mvcap.sim.simulate import SimulationConfig, simulate_session
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sample_logs" / "demo.mcap"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mvcap.errors import MvcapError
-from mvcap.topics import Field, TopicSpec, concat_batches, slice_batch
+from mvcap.pipeline.topics import Field, TopicSpec, concat_batches, slice_batch
 
 SPEC = TopicSpec(
     "/demo/points", "mvcap.Demo", "test topic",

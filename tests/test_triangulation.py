@@ -6,9 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.hand import HandModel, forward_kinematics
-from mvcap.simulate import WORKSPACE_CENTER, make_rig
-from mvcap.triangulation import (
+from mvcap.geometry.triangulation import (
     count_views,
     extrinsic_matrices,
     normalized_observations,
@@ -16,6 +14,8 @@ from mvcap.triangulation import (
     triangulate_dlt,
     triangulate_rig,
 )
+from mvcap.hand.model import HandModel, forward_kinematics
+from mvcap.sim.simulate import WORKSPACE_CENTER, make_rig
 
 RIG = make_rig(4)
 PROJECTIONS = extrinsic_matrices(RIG)

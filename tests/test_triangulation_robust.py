@@ -9,10 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from mvcap.camera import Camera, Rig
-from mvcap.hand import HandModel, forward_kinematics
-from mvcap.simulate import WORKSPACE_CENTER, SimulationConfig, make_rig, simulate_detections
-from mvcap.triangulation import (
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.geometry.triangulation import (
     DEFAULT_THRESHOLD_SIGMAS,
     TriangulationError,
     _project_with_jacobian,
@@ -20,6 +18,8 @@ from mvcap.triangulation import (
     triangulate_rig,
     triangulate_robust,
 )
+from mvcap.hand.model import HandModel, forward_kinematics
+from mvcap.sim.simulate import WORKSPACE_CENTER, SimulationConfig, make_rig, simulate_detections
 
 RIG = make_rig(4)
 

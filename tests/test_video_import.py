@@ -8,12 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from mvcap.calib_import import ForeignCalibration
-from mvcap.camera import Camera, Rig
 from mvcap.errors import MvcapError
-from mvcap.mcap_io import McapReader
-from mvcap.session import Session
-from mvcap.video_import import (
+from mvcap.formats.calib_import import ForeignCalibration
+from mvcap.formats.mcap_io import McapReader
+from mvcap.formats.session import Session
+from mvcap.formats.video_import import (
     STANDARD_DHT_SEGMENT,
     VideoImportError,
     find_videos,
@@ -23,6 +22,7 @@ from mvcap.video_import import (
     match_videos,
     read_timestamps_csv,
 )
+from mvcap.geometry.camera import Camera, Rig
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 HANDPOSE3D = SHARED_DATA / "handpose3d_stereo_hands"

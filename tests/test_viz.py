@@ -1,4 +1,4 @@
-"""Tests of mvcap.viz: Foxglove messages (values, NaN handling, determinism), MCAP round trip, layout."""
+"""Tests of mvcap.viz.scene: Foxglove messages (values, NaN handling, determinism), MCAP round trip, layout."""
 
 from __future__ import annotations
 
@@ -14,11 +14,13 @@ from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 
-from mvcap import viz
-from mvcap.camera import Camera, Rig
-from mvcap.hand import BONES, N_KEYPOINTS, HandModel, forward_kinematics
-from mvcap.mcap_io import McapReader, McapWriter, decode_all
-from mvcap.session import matrix_to_quaternion, quaternion_to_matrix
+from mvcap.formats import foxglove
+from mvcap.formats.mcap_io import McapReader, McapWriter, decode_all
+from mvcap.formats.session import matrix_from_quaternion_xyzw, quaternion_xyzw_from_matrix
+from mvcap.geometry.camera import Camera, Rig
+from mvcap.hand.model import BONES, N_KEYPOINTS, HandModel, forward_kinematics
+from mvcap.viz import layout as viz_layout
+from mvcap.viz import scene as viz
 from tests.foxglove_check import foxglove_read_check
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,7 +67,7 @@ def frame_messages(rig: Rig, frame: int) -> dict[str, object]:
         detected = camera.project(points) + rng.normal(0, 0.5, (N_KEYPOINTS, 2))
         detected[rng.random(N_KEYPOINTS) < 0.1] = np.nan
         outlier = rng.random(N_KEYPOINTS) < 0.1
-        messages[viz.annotations_topic(camera.name)] = viz.image_annotations(
+        messages[foxglove.annotations_topic(camera.name)] = viz.image_annotations(
             timestamp, camera.name, detected, camera.project(points), outlier
         )
     triangulated = points + rng.normal(0, 0.002, points.shape)
@@ -80,9 +82,10 @@ def write_run(path: Path, rig: Rig, frames: int = 5) -> int:
     count = 0
     with McapWriter(path) as writer:
         for camera in rig.cameras:
-            writer.write_protobuf(f"/{camera.name}/calibration", viz.camera_calibration(camera, START_NS), START_NS)
-        writer.write_protobuf("/tf", viz.rig_transforms(rig, START_NS), START_NS)
-        writer.write_protobuf(viz.CAMERAS_SCENE_TOPIC, viz.camera_frustums(rig, START_NS), START_NS)
+            calibration = foxglove.camera_calibration(camera, START_NS)
+            writer.write_protobuf(f"/{camera.name}/calibration", calibration, START_NS)
+        writer.write_protobuf("/tf", foxglove.rig_transforms(rig, START_NS), START_NS)
+        writer.write_protobuf(foxglove.CAMERAS_SCENE_TOPIC, foxglove.camera_frustums(rig, START_NS), START_NS)
         count += len(rig) + 2
         for frame in range(frames):
             for topic, message in frame_messages(rig, frame).items():
@@ -101,7 +104,7 @@ def write_run(path: Path, rig: Rig, frames: int = 5) -> int:
 )
 def test_camera_calibration_fields(index: int, model: str, coefficients: int) -> None:
     camera = make_rig().cameras[index]
-    message = viz.camera_calibration(camera, START_NS)
+    message = foxglove.camera_calibration(camera, START_NS)
     assert (message.timestamp.seconds, message.timestamp.nanos) == (1_700_000_000, 123_456_789)
     assert message.frame_id == camera.name
     assert (message.width, message.height) == camera.image_size
@@ -115,14 +118,14 @@ def test_camera_calibration_fields(index: int, model: str, coefficients: int) ->
 
 def test_rig_transforms_give_camera_poses_in_world() -> None:
     rig = make_rig()
-    message = viz.rig_transforms(rig, START_NS)
+    message = foxglove.rig_transforms(rig, START_NS)
     assert [t.child_frame_id for t in message.transforms] == rig.names
     rng = np.random.default_rng(0)
     for camera, transform in zip(rig.cameras, message.transforms, strict=True):
         assert transform.parent_frame_id == "world"
         q = transform.rotation
         assert q.w >= 0 and abs(np.linalg.norm([q.x, q.y, q.z, q.w]) - 1) < 1e-15
-        camera_to_world = quaternion_to_matrix([q.x, q.y, q.z, q.w])
+        camera_to_world = matrix_from_quaternion_xyzw([q.x, q.y, q.z, q.w])
         np.testing.assert_allclose(camera_to_world, camera.R.T, atol=1e-12)
         translation = np.array([transform.translation.x, transform.translation.y, transform.translation.z])
         np.testing.assert_allclose(translation, camera.center, atol=1e-12)
@@ -141,26 +144,26 @@ def test_palm_transform_maps_palm_to_world(angle: float) -> None:
     assert (message.parent_frame_id, message.child_frame_id) == ("world", "palm")
     assert (message.timestamp.seconds, message.timestamp.nanos) == (1_700_000_000, 123_456_796)
     q = np.array([message.rotation.x, message.rotation.y, message.rotation.z, message.rotation.w])
-    np.testing.assert_allclose(q, matrix_to_quaternion(palm_rotation), atol=1e-15)
-    np.testing.assert_allclose(quaternion_to_matrix(q), palm_rotation, atol=1e-12)
+    np.testing.assert_allclose(q, quaternion_xyzw_from_matrix(palm_rotation), atol=1e-15)
+    np.testing.assert_allclose(matrix_from_quaternion_xyzw(q), palm_rotation, atol=1e-12)
     translation = message.translation
     np.testing.assert_array_equal([translation.x, translation.y, translation.z], palm_translation)
     assert viz.palm_transform(palm_rotation, palm_translation, 0, frame_id="hand").child_frame_id == "hand"
 
 
 def test_transform_arguments_are_checked() -> None:
-    with pytest.raises(viz.VizError, match="not a rotation"):
+    with pytest.raises(foxglove.VizError, match="not a rotation"):
         viz.palm_transform(np.diag([1.0, 1.0, -1.0]), np.zeros(3), 0)  # a reflection
-    with pytest.raises(viz.VizError, match="not a rotation"):
+    with pytest.raises(foxglove.VizError, match="not a rotation"):
         viz.palm_transform(np.eye(3) * 1.01, np.zeros(3), 0)
-    with pytest.raises(viz.VizError, match="palm translation"):
+    with pytest.raises(foxglove.VizError, match="palm translation"):
         viz.palm_transform(np.eye(3), [0.0, np.nan, 0.0], 0)
-    with pytest.raises(viz.VizError, match="shape"):
+    with pytest.raises(foxglove.VizError, match="shape"):
         viz.palm_transform(np.eye(3), np.zeros(4), 0)
-    with pytest.raises(viz.VizError, match="frame_id"):
+    with pytest.raises(foxglove.VizError, match="frame_id"):
         viz.palm_transform(np.eye(3), np.zeros(3), 0, frame_id="")
     for bad in (-1, 1.5, True, "0"):
-        with pytest.raises(viz.VizError, match="timestamp_ns"):
+        with pytest.raises(foxglove.VizError, match="timestamp_ns"):
             viz.palm_transform(np.eye(3), np.zeros(3), bad)  # type: ignore[arg-type]
     assert viz.palm_transform(np.eye(3), np.zeros(3), np.int64(3_000_000_001)).timestamp.nanos == 1
 
@@ -200,7 +203,7 @@ def test_image_annotations_layers_and_nan_skipping() -> None:
         assert annotation.timestamp == message.timestamp
         rgba = (annotation.outline_color.r, annotation.outline_color.g, annotation.outline_color.b,
                 annotation.outline_color.a)  # fmt: skip
-        np.testing.assert_allclose(rgba, viz.COLORS[color], atol=1e-7)  # Color holds doubles
+        np.testing.assert_allclose(rgba, foxglove.COLORS[color], atol=1e-7)  # Color holds doubles
         assert annotation.thickness > 0
     assert [text.text for text in message.texts] == ["cam0", "detected 16", "outliers 2", "fitted model"]
     assert all(text.font_size > 0 and text.timestamp == message.timestamp for text in message.texts)
@@ -221,13 +224,13 @@ def test_image_annotations_optional_parts() -> None:
 
 def test_image_annotations_arguments_are_checked() -> None:
     good = np.zeros((N_KEYPOINTS, 2))
-    with pytest.raises(viz.VizError, match="cam0: detected keypoints must have shape"):
+    with pytest.raises(foxglove.VizError, match="cam0: detected keypoints must have shape"):
         viz.image_annotations(0, "cam0", np.zeros((20, 2)))
-    with pytest.raises(viz.VizError, match="cam0: reprojected keypoints must have shape"):
+    with pytest.raises(foxglove.VizError, match="cam0: reprojected keypoints must have shape"):
         viz.image_annotations(0, "cam0", good, np.zeros((N_KEYPOINTS, 3)))
-    with pytest.raises(viz.VizError, match="cam0: outlier must be a boolean array"):
+    with pytest.raises(foxglove.VizError, match="cam0: outlier must be a boolean array"):
         viz.image_annotations(0, "cam0", good, None, np.zeros(N_KEYPOINTS))
-    with pytest.raises(viz.VizError, match="numeric"):
+    with pytest.raises(foxglove.VizError, match="numeric"):
         viz.image_annotations(0, "cam0", [["a", "b"]] * N_KEYPOINTS)
 
 
@@ -281,14 +284,14 @@ def test_hand_scene_skips_nan_bones_and_deletes_absent_layers() -> None:
         ("hand/triangulated", SceneEntityDeletion.MATCHING_ID, 42),
         ("hand/truth", SceneEntityDeletion.MATCHING_ID, 42),
     ]
-    with pytest.raises(viz.VizError, match="fit keypoints must have shape"):
+    with pytest.raises(foxglove.VizError, match="fit keypoints must have shape"):
         viz.hand_scene(0, points[:20])
 
 
 def test_camera_frustums_follow_the_lens() -> None:
     rig = make_rig()
     depth = 0.15
-    update = viz.camera_frustums(rig, START_NS, depth=depth)
+    update = foxglove.camera_frustums(rig, START_NS, depth=depth)
     assert [entity.id for entity in update.entities] == [f"camera/{name}" for name in rig.names]
     for camera, entity in zip(rig.cameras, update.entities, strict=True):
         assert entity.frame_id == "world" and entity.HasField("lifetime") and not entity.frame_locked
@@ -312,8 +315,8 @@ def test_camera_frustums_follow_the_lens() -> None:
         np.testing.assert_allclose([label.pose.position.x, label.pose.position.y, label.pose.position.z],
                                    camera.center, atol=1e-12)  # fmt: skip
     for bad in (0.0, -0.1, np.inf, np.nan, "0.1"):
-        with pytest.raises(viz.VizError, match="depth"):
-            viz.camera_frustums(rig, 0, depth=bad)  # type: ignore[arg-type]
+        with pytest.raises(foxglove.VizError, match="depth"):
+            foxglove.camera_frustums(rig, 0, depth=bad)  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -349,12 +352,12 @@ def test_run_mcap_round_trip(tmp_path: Path) -> None:
     tf = [m for m in messages if m.topic == "/tf"]
     for camera, transform in zip(rig.cameras, tf[0].message.transforms, strict=True):
         q = transform.rotation
-        np.testing.assert_allclose(quaternion_to_matrix([q.x, q.y, q.z, q.w]), camera.R.T, atol=1e-12)
+        np.testing.assert_allclose(matrix_from_quaternion_xyzw([q.x, q.y, q.z, q.w]), camera.R.T, atol=1e-12)
     palm = tf[3].message.transforms[0]
     _, palm_rotation, _ = hand_points(2)
     assert palm.child_frame_id == "palm" and tf[3].log_time_ns == START_NS + 2 * PERIOD_NS
     q = palm.rotation
-    np.testing.assert_allclose(quaternion_to_matrix([q.x, q.y, q.z, q.w]), palm_rotation, atol=1e-12)
+    np.testing.assert_allclose(matrix_from_quaternion_xyzw([q.x, q.y, q.z, q.w]), palm_rotation, atol=1e-12)
     annotations = [m.message for m in messages if m.topic == "/cam2/annotations"]
     expected = [frame_messages(rig, frame)["/cam2/annotations"] for frame in range(6)]
     assert [[len(a.points) for a in m.points] for m in annotations] == [[len(a.points) for a in m.points]
@@ -396,15 +399,15 @@ def panel_ids(node: object) -> list[str]:
 
 def test_saved_layout_is_the_generated_one(tmp_path: Path) -> None:
     saved = json.loads((REPO / "docs" / "foxglove-layout.json").read_text(encoding="utf-8"))
-    assert saved == viz.foxglove_layout()
-    viz.save_foxglove_layout(tmp_path / "layout.json")
+    assert saved == viz_layout.foxglove_layout()
+    viz_layout.save_foxglove_layout(tmp_path / "layout.json")
     assert (tmp_path / "layout.json").read_text(encoding="utf-8") == (REPO / "docs" / "foxglove-layout.json").read_text(
         encoding="utf-8"
     )
 
 
 def test_layout_panels_and_topics() -> None:
-    layout = viz.foxglove_layout()
+    layout = viz_layout.foxglove_layout()
     assert set(layout) == {"configById", "globalVariables", "userNodes", "playbackConfig", "layout"}
     config = layout["configById"]
     ids = panel_ids(layout["layout"])
@@ -426,14 +429,14 @@ def test_layout_panels_and_topics() -> None:
 
 def test_layout_for_other_rigs() -> None:
     for names in (["left"], ["a", "b", "c"], [f"c{i}" for i in range(7)]):
-        layout = viz.foxglove_layout(names)
+        layout = viz_layout.foxglove_layout(names)
         assert sorted(i for i in panel_ids(layout["layout"]) if i.startswith("Image!")) == sorted(
             f"Image!{name}" for name in names
         )
-    with pytest.raises(viz.VizError, match="distinct"):
-        viz.foxglove_layout(["a", "a"])
-    with pytest.raises(viz.VizError, match="distinct"):
-        viz.foxglove_layout([])
+    with pytest.raises(foxglove.VizError, match="distinct"):
+        viz_layout.foxglove_layout(["a", "a"])
+    with pytest.raises(foxglove.VizError, match="distinct"):
+        viz_layout.foxglove_layout([])
 
 
 def test_foxglove_check_rejects_a_non_foxglove_schema(tmp_path: Path) -> None:

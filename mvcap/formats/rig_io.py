@@ -1,0 +1,210 @@
+"""Calibration files: mvcap's rig YAML and anipose's ``calibration.toml``.
+
+mvcap's own YAML (``calib/*.yaml``)::
+
+    units: m
+    cameras:
+      cam0:
+        image_size: [1280, 720]      # width, height in pixels
+        K: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]
+        dist: [k1, k2, p1, p2, k3]   # or 8 rational coefficients
+        R: [[...], [...], [...]]     # world -> camera rotation
+        t: [tx, ty, tz]              # world -> camera translation, metres
+        rms_px: 0.31                 # optional
+
+Floats are written with Python's shortest round-trip representation, so reading a written file gives
+back the identical numbers.
+
+anipose ``calibration.toml`` (also used by FreeMoCap and Pose2Sim): one ``[cam_N]`` table per camera
+with ``name``, ``size`` (width, height), ``matrix``, ``distortions``, ``rotation`` (a Rodrigues vector)
+and ``translation``. anipose stores the translation in whatever unit the calibration board was
+measured in (millimetres for most anipose and FreeMoCap projects, metres for Pose2Sim), and the file
+does not say which; :func:`load_anipose` therefore takes the unit explicitly.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from mvcap.files import atomic_write_text, read_yaml
+from mvcap.geometry.camera import CalibrationError, Camera, Rig, _as_float_array
+
+__all__ = [
+    "UNIT_SCALES",
+    "load_anipose",
+    "load_rig",
+    "rig_from_dict",
+    "rig_to_dict",
+    "save_anipose",
+    "save_rig",
+]
+
+#: Metres per unit for the translation units accepted by :func:`load_anipose` / :func:`save_anipose`.
+UNIT_SCALES: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def rig_to_dict(rig: Rig) -> dict:
+    """The calibration YAML document of a rig, as plain Python types."""
+    cameras = {}
+    for camera in rig.cameras:
+        entry: dict = {
+            "image_size": [int(v) for v in camera.image_size],
+            "K": camera.K.tolist(),
+            "dist": camera.dist.tolist(),
+            "R": camera.R.tolist(),
+            "t": camera.t.tolist(),
+        }
+        if camera.rms_px is not None:
+            entry["rms_px"] = float(camera.rms_px)
+        cameras[camera.name] = entry
+    return {"units": "m", "cameras": cameras}
+
+
+def rig_from_dict(document: object, source: str = "calibration") -> Rig:
+    """Build a rig from a calibration YAML document; errors name ``source``."""
+    if not isinstance(document, dict) or not isinstance(document.get("cameras"), dict):
+        raise CalibrationError(f"{source}: expected a mapping with a 'cameras' mapping")
+    units = document.get("units", "m")
+    if units != "m":
+        raise CalibrationError(f"{source}: units must be 'm' (metres), got {units!r}")
+    if not document["cameras"]:
+        raise CalibrationError(f"{source}: no cameras")
+    cameras = []
+    for name, entry in document["cameras"].items():
+        if not isinstance(entry, dict):
+            raise CalibrationError(f"{source}: camera {name!r} must be a mapping")
+        missing = [key for key in ("image_size", "K", "dist", "R", "t") if key not in entry]
+        if missing:
+            raise CalibrationError(f"{source}: camera {name!r} lacks {', '.join(missing)}")
+        try:
+            cameras.append(
+                Camera(
+                    name=str(name),
+                    image_size=tuple(entry["image_size"]),
+                    K=entry["K"],
+                    dist=entry["dist"],
+                    R=entry["R"],
+                    t=entry["t"],
+                    rms_px=None if entry.get("rms_px") is None else float(entry["rms_px"]),
+                )
+            )
+        except (CalibrationError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{source}: {exc}") from exc
+    return Rig(cameras)
+
+
+def load_rig(path: str | Path) -> Rig:
+    """Read an mvcap calibration YAML file.
+
+    Raises
+    ------
+    CalibrationError
+        The file is missing, not YAML, or describes invalid cameras (the message names the file).
+    """
+    document = read_yaml(path, "calibration", CalibrationError)
+    return rig_from_dict(document, source=str(path))
+
+
+def save_rig(rig: Rig, path: str | Path) -> None:
+    """Write a rig as mvcap calibration YAML, atomically."""
+    text = yaml.safe_dump(rig_to_dict(rig), sort_keys=False, default_flow_style=None, width=120)
+    atomic_write_text(Path(path), text)
+
+
+def _unit_scale(unit: str | float) -> float:
+    if isinstance(unit, str):
+        if unit not in UNIT_SCALES:
+            raise CalibrationError(f"unknown unit {unit!r}: use one of {', '.join(UNIT_SCALES)} or a number")
+        return UNIT_SCALES[unit]
+    scale = float(unit)
+    if not math.isfinite(scale) or scale <= 0:
+        raise CalibrationError(f"unit scale must be a positive number of metres, got {unit!r}")
+    return scale
+
+
+def load_anipose(path: str | Path, unit: str | float) -> Rig:
+    """Read an anipose / FreeMoCap / Pose2Sim ``calibration.toml``.
+
+    Parameters
+    ----------
+    path : path
+        The TOML file.
+    unit : {"m", "cm", "mm"} or float
+        Unit of the file's translations (metres per unit when a number): anipose stores the
+        unit of the board's square length, which the file does not record.
+    """
+    path = Path(path)
+    scale = _unit_scale(unit)
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read calibration ({exc.strerror or exc})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise CalibrationError(f"{path}: not valid TOML ({exc})") from exc
+    cameras = []
+    for key, table in document.items():
+        if key == "metadata" or not isinstance(table, dict):
+            continue
+        missing = [k for k in ("size", "matrix", "distortions", "rotation", "translation") if k not in table]
+        if missing:
+            raise CalibrationError(f"{path}: [{key}] lacks {', '.join(missing)}")
+        try:
+            rvec = _as_float_array(table["rotation"], (3,), f"[{key}] rotation")
+            cameras.append(
+                Camera(
+                    name=str(table.get("name", key)),
+                    image_size=tuple(int(v) for v in table["size"]),
+                    K=table["matrix"],
+                    dist=table["distortions"],
+                    R=cv2.Rodrigues(rvec)[0],
+                    t=_as_float_array(table["translation"], (3,), f"[{key}] translation") * scale,
+                )
+            )
+        except (CalibrationError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{path}: {exc}") from exc
+    if not cameras:
+        raise CalibrationError(f"{path}: no camera tables found")
+    return Rig(cameras)
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def save_anipose(rig: Rig, path: str | Path, unit: str | float = "m") -> None:
+    """Write a rig as anipose ``calibration.toml``, translations in ``unit``, atomically."""
+    scale = _unit_scale(unit)
+    lines: list[str] = []
+    for index, camera in enumerate(rig.cameras):
+        rvec = cv2.Rodrigues(camera.R)[0].ravel()
+        lines += [
+            f"[cam_{index}]",
+            f"name = {_toml_value(camera.name)}",
+            f"size = {_toml_value([int(v) for v in camera.image_size])}",
+            f"matrix = {_toml_value(camera.K.tolist())}",
+            f"distortions = {_toml_value(camera.dist.tolist())}",
+            f"rotation = {_toml_value(rvec.tolist())}",
+            f"translation = {_toml_value((camera.t / scale).tolist())}",
+            "",
+        ]
+    errors = [camera.rms_px for camera in rig.cameras if camera.rms_px is not None]
+    lines += ["[metadata]", "adjusted = false", f"error = {_toml_value(float(np.mean(errors)) if errors else 0.0)}"]
+    atomic_write_text(Path(path), "\n".join(lines) + "\n")
+
+

@@ -1,0 +1,1330 @@
+"""The recorded-session format: per-camera 2D hand keypoints, calibration, images and ground truth in MCAP.
+
+A session is an MCAP file (see ``docs/session-format.md`` for the full specification):
+
+- ``/<cam>/calibration``  foxglove.CameraCalibration (protobuf): intrinsics and distortion.
+- ``/tf``                 foxglove.FrameTransforms (protobuf): each camera's pose in "world".
+- ``/<cam>/image``        foxglove.CompressedImage (protobuf), optional.
+- ``/<cam>/keypoints2d``  ``mvcap.Keypoints2D`` (JSON): 21 keypoints in pixels of the distorted image.
+- ``/truth/...``          simulated ground truth (3D keypoints, hand state, detection flags).
+- metadata ``mvcap.formats.session``: generator, version, command line, seed, fps, ...
+
+Cameras need not be synchronised: :func:`iter_groups` groups per-camera keypoint messages into
+multi-view frames by capture time (the message log time), streaming, with bounded memory.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from mvcap.errors import MvcapError
+from mvcap.formats.foxglove import WORLD_FRAME, camera_calibration, rig_transforms
+from mvcap.formats.mcap_io import ChannelInfo, DecodedMessage, McapFormatError, McapReader, McapWriter, nan_to_none
+from mvcap.geometry.camera import CalibrationError, Camera, Rig
+from mvcap.geometry.rotations import matrix_from_quaternion_xyzw, quaternion_xyzw_from_matrix
+from mvcap.hand.model import JOINT_NAMES, KEYPOINT_NAMES, N_JOINTS, N_KEYPOINTS
+
+__all__ = [
+    "CALIBRATION_SCHEMA",
+    "DETECTION_TRUTH_SCHEMA",
+    "HAND_STATE_SCHEMA",
+    "IMAGE_SCHEMA",
+    "KEYPOINTS2D_SCHEMA",
+    "KEYPOINTS3D_SCHEMA",
+    "METADATA_NAME",
+    "TF_SCHEMA",
+    "TF_TOPIC",
+    "TRUTH_HAND_STATE_TOPIC",
+    "TRUTH_KEYPOINTS3D_TOPIC",
+    "WORLD_FRAME",
+    "CameraSummary",
+    "DetectionTruth",
+    "MultiViewFrame",
+    "Session",
+    "SessionError",
+    "SessionInfo",
+    "SessionWriter",
+    "TruthFrame",
+    "calibration_topic",
+    "detection_truth_topic",
+    "format_info",
+    "group_frames",
+    "image_topic",
+    "iter_groups",
+    "keypoints_topic",
+    "matrix_from_quaternion_xyzw",
+    "quaternion_xyzw_from_matrix",
+    "session_info",
+]
+
+log = logging.getLogger("mvcap.formats.session")
+T = TypeVar("T")
+
+# --------------------------------------------------------------------------------------------------
+# Names
+
+TF_TOPIC = "/tf"
+TRUTH_KEYPOINTS3D_TOPIC = "/truth/keypoints3d"
+TRUTH_HAND_STATE_TOPIC = "/truth/hand_state"
+METADATA_NAME = "mvcap.session"
+#: Version of this format, stored in the ``mvcap.formats.session`` metadata as ``format``.
+FORMAT = "mvcap.session/1"
+
+CALIBRATION_SCHEMA = "foxglove.CameraCalibration"
+TF_SCHEMA = "foxglove.FrameTransforms"
+IMAGE_SCHEMA = "foxglove.CompressedImage"
+KEYPOINTS2D_SCHEMA = "mvcap.Keypoints2D"
+KEYPOINTS3D_SCHEMA = "mvcap.Keypoints3D"
+HAND_STATE_SCHEMA = "mvcap.HandState"
+DETECTION_TRUTH_SCHEMA = "mvcap.DetectionTruth"
+#: Channel metadata key of ``/<cam>/calibration`` holding the calibration's reprojection RMS (pixels).
+RMS_METADATA_KEY = "mvcap.rms_px"
+
+_CAMERA_SUFFIXES = ("keypoints2d", "image", "calibration")
+_CAMERA_TOPIC = re.compile(r"^/([^/]+)/(keypoints2d|image|calibration)$")
+_CAMERA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+_RESERVED_NAMES = {"truth", "tf"}
+_IMAGE_FORMATS = ("jpeg", "png")
+
+
+def calibration_topic(camera: str) -> str:
+    return f"/{camera}/calibration"
+
+
+def image_topic(camera: str) -> str:
+    return f"/{camera}/image"
+
+
+def keypoints_topic(camera: str) -> str:
+    return f"/{camera}/keypoints2d"
+
+
+def detection_truth_topic(camera: str) -> str:
+    return f"/truth/{camera}/keypoints2d"
+
+
+def _check_camera_name(name: str) -> str:
+    if not isinstance(name, str) or not _CAMERA_NAME.match(name) or name in _RESERVED_NAMES:
+        raise ValueError(
+            f"camera name {name!r} cannot be a topic segment: use letters, digits, '_', '.', '-' "
+            "(not 'truth' or 'tf')"
+        )
+    return name
+
+
+# --------------------------------------------------------------------------------------------------
+# JSON schemas (each titled with its schema name, as Foxglove shows the title)
+
+_NULLABLE_POINT2 = {"type": ["array", "null"], "items": {"type": "number"}, "minItems": 2, "maxItems": 2}
+_KEYPOINT_LIST = f"{N_KEYPOINTS} entries in MediaPipe order: {', '.join(KEYPOINT_NAMES)}"
+
+
+def _points_schema(item: dict, what: str) -> dict:
+    return {
+        "type": "array",
+        "minItems": N_KEYPOINTS,
+        "maxItems": N_KEYPOINTS,
+        "items": item,
+        "description": f"{what}; {_KEYPOINT_LIST}",
+    }
+
+
+_FRAME_PROPERTY = {"type": "integer", "minimum": 0, "description": "frame number (per camera for detections)"}
+_CAMERA_PROPERTY = {"type": "string", "description": "camera name (the <cam> of the topic)"}
+
+JSON_SCHEMAS: dict[str, dict] = {
+    KEYPOINTS2D_SCHEMA: {
+        "title": KEYPOINTS2D_SCHEMA,
+        "description": "2D hand keypoints detected in one camera image; log time = capture time",
+        "type": "object",
+        "properties": {
+            "frame": _FRAME_PROPERTY,
+            "camera": _CAMERA_PROPERTY,
+            "points": _points_schema(
+                _NULLABLE_POINT2, "[u, v] pixels of the distorted image, null if not detected"
+            ),
+            "scores": _points_schema(
+                {"type": ["number", "null"]}, "detector confidence, null if not detected"
+            ),
+        },
+        "required": ["frame", "camera", "points", "scores"],
+    },
+    KEYPOINTS3D_SCHEMA: {
+        "title": KEYPOINTS3D_SCHEMA,
+        "description": "True 3D hand keypoints of a simulated session",
+        "type": "object",
+        "properties": {
+            "frame": _FRAME_PROPERTY,
+            "points": _points_schema(
+                {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+                "[x, y, z] world metres",
+            ),
+        },
+        "required": ["frame", "points"],
+    },
+    HAND_STATE_SCHEMA: {
+        "title": HAND_STATE_SCHEMA,
+        "description": "True hand state of a simulated session: palm pose and joint angles",
+        "type": "object",
+        "properties": {
+            "frame": _FRAME_PROPERTY,
+            "palm": {
+                "type": "object",
+                "description": "palm-to-world pose: x_world = R x_palm + T",
+                "properties": {
+                    "rotation": {
+                        "type": "array",
+                        "items": {"type": "number"},
+                        "minItems": 4,
+                        "maxItems": 4,
+                        "description": "unit quaternion [qx, qy, qz, qw] of R, qw >= 0",
+                    },
+                    "translation": {
+                        "type": "array",
+                        "items": {"type": "number"},
+                        "minItems": 3,
+                        "maxItems": 3,
+                        "description": "T, world metres",
+                    },
+                },
+                "required": ["rotation", "translation"],
+            },
+            "joints": {
+                "type": "object",
+                "description": "joint angles in radians",
+                "properties": {name: {"type": "number"} for name in JOINT_NAMES},
+                "required": list(JOINT_NAMES),
+            },
+        },
+        "required": ["frame", "palm", "joints"],
+    },
+    DETECTION_TRUTH_SCHEMA: {
+        "title": DETECTION_TRUTH_SCHEMA,
+        "description": "What the simulated detections on /<cam>/keypoints2d should have been",
+        "type": "object",
+        "properties": {
+            "frame": _FRAME_PROPERTY,
+            "camera": _CAMERA_PROPERTY,
+            "points": _points_schema(_NULLABLE_POINT2, "noise-free [u, v] pixels, null if behind the camera"),
+            "outlier": _points_schema({"type": "boolean"}, "the detection is a simulated gross outlier"),
+            "occluded": _points_schema({"type": "boolean"}, "the keypoint is hidden in this view"),
+        },
+        "required": ["frame", "camera", "points", "outlier", "occluded"],
+    },
+}
+
+
+# --------------------------------------------------------------------------------------------------
+# Rotations
+
+
+
+
+
+
+def _timestamp(time_ns: int) -> Timestamp:
+    return Timestamp(seconds=time_ns // 1_000_000_000, nanos=time_ns % 1_000_000_000)
+
+
+# --------------------------------------------------------------------------------------------------
+# Records
+
+
+class SessionError(MvcapError):
+    """A session file is unusable (not MCAP, truncated, malformed message, no cameras, ...)."""
+
+
+@dataclass(frozen=True, eq=False)
+class MultiViewFrame:
+    """Keypoint detections of every camera at one moment (a group of per-camera messages).
+
+    Attributes
+    ----------
+    index : int
+        0, 1, ... in time order.
+    timestamp_ns : int
+        Median capture time of the grouped messages.
+    cameras : tuple of str
+        All cameras of the session, in rig order (C of them).
+    points : array, shape (C, 21, 2)
+        Pixels of the distorted image; NaN where a keypoint is missing (whole camera if absent).
+    scores : array, shape (C, 21)
+        Detector scores; NaN where missing.
+    present : array of bool, shape (C,)
+        The camera had a message in this group.
+    camera_times_ns : array of int64, shape (C,)
+        Capture time per camera, -1 where absent.
+    source_frames : array of int64, shape (C,)
+        The ``frame`` field of each camera's message (-1 where absent); for frames grouped from images,
+        the image's index in its camera's stream.
+    images : tuple of (bytes, str) or None, length C, or None
+        For frames grouped from images (:meth:`Session.iter_frames` with ``source="images"``): each
+        camera's encoded image and its format ("jpeg" or "png"), None where absent; None otherwise.
+    """
+
+    index: int
+    timestamp_ns: int
+    cameras: tuple[str, ...]
+    points: np.ndarray
+    scores: np.ndarray
+    present: np.ndarray
+    camera_times_ns: np.ndarray
+    source_frames: np.ndarray
+    images: tuple[tuple[bytes, str] | None, ...] | None = None
+
+    @property
+    def complete(self) -> bool:
+        """Every camera has a message in this frame."""
+        return bool(self.present.all())
+
+
+@dataclass(frozen=True, eq=False)
+class TruthFrame:
+    """Ground truth of one simulated frame.
+
+    Attributes
+    ----------
+    frame : int
+    timestamp_ns : int
+    keypoints3d : array, shape (21, 3)
+        World metres (NaN if the file lacks /truth/keypoints3d).
+    palm_rotation : array, shape (3, 3)
+        Palm-to-world rotation (NaN if the file lacks /truth/hand_state).
+    palm_translation : array, shape (3,)
+        Palm-to-world translation, metres.
+    joints : array, shape (20,)
+        Joint angles (radians) in the order of :data:`mvcap.hand.JOINT_NAMES`.
+    """
+
+    frame: int
+    timestamp_ns: int
+    keypoints3d: np.ndarray
+    palm_rotation: np.ndarray
+    palm_translation: np.ndarray
+    joints: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionTruth:
+    """What one simulated detection message should have been.
+
+    Attributes
+    ----------
+    camera : str
+    frame : int
+    timestamp_ns : int
+    points : array, shape (21, 2)
+        Noise-free projections in pixels; NaN if behind the camera.
+    outlier : array of bool, shape (21,)
+        The detection of this keypoint is a simulated gross outlier.
+    occluded : array of bool, shape (21,)
+        The keypoint is hidden in this view.
+    """
+
+    camera: str
+    frame: int
+    timestamp_ns: int
+    points: np.ndarray
+    outlier: np.ndarray
+    occluded: np.ndarray
+
+
+# --------------------------------------------------------------------------------------------------
+# Writing
+
+
+def _array(value: np.ndarray, shape: tuple[int, ...], what: str, dtype: Any = np.float64) -> np.ndarray:
+    array = np.asarray(value, dtype=dtype)
+    if array.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {array.shape}")
+    if array.dtype.kind == "f" and np.isinf(array).any():
+        raise ValueError(f"{what} contains infinite values")
+    return array
+
+
+def _frame(frame: int) -> int:
+    if isinstance(frame, bool) or not isinstance(frame, int | np.integer) or frame < 0:
+        raise ValueError(f"frame must be a non-negative integer, got {frame!r}")
+    return int(frame)
+
+
+def _nullable_rows(points: np.ndarray) -> list[list[float] | None]:
+    """Rows of an (N, D) array as lists, None for rows with any NaN."""
+    rows: list[Any] = nan_to_none(points)
+    missing = np.isnan(points).any(axis=1)
+    return [None if gone else row for row, gone in zip(rows, missing.tolist(), strict=True)]
+
+
+class SessionWriter:
+    """Write a session MCAP atomically (the file appears only when closed without an exception).
+
+    Parameters
+    ----------
+    path : path
+        Output ``.mcap``.
+    metadata : dict of str to str, optional
+        Stored as the ``mvcap.formats.session`` metadata record, with ``format`` set to this format's version.
+    compression : {"zstd", "lz4", "none"}
+
+    Notes
+    -----
+    Write messages in (roughly) increasing capture time: readers hold all chunks whose time
+    ranges overlap in memory while merging them. Camera names must be usable as topic segments.
+    """
+
+    def __init__(
+        self, path: str | Path, *, metadata: dict[str, str] | None = None, compression: str = "zstd"
+    ) -> None:
+        self._writer = McapWriter(path, compression=compression)
+        self.path = self._writer.path
+        try:
+            extra = {key: value for key, value in (metadata or {}).items() if key != "format"}
+            self._writer.add_metadata(METADATA_NAME, {"format": FORMAT, **extra})
+        except BaseException:
+            self._writer.abort()
+            raise
+
+    def __enter__(self) -> SessionWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
+        self._writer.__exit__(exc_type, exc, tb)
+
+    @property
+    def closed(self) -> bool:
+        return self._writer.closed
+
+    @property
+    def mcap(self) -> McapWriter:
+        """The underlying writer, for extra topics."""
+        return self._writer
+
+    def close(self) -> None:
+        """Finish the file and move it into place (valid with whatever was written so far)."""
+        self._writer.close()
+
+    def abort(self) -> None:
+        """Discard the file."""
+        self._writer.abort()
+
+    def write_rig(self, rig: Rig, log_time_ns: int = 0) -> None:
+        """Write each camera's ``/<cam>/calibration`` and one ``/tf`` message with every camera's pose.
+
+        Parameters
+        ----------
+        rig : Rig
+            Its camera order is the session's camera order.
+        log_time_ns : int
+            Log time of these messages: the first frame's capture time, or 0.
+        """
+        for camera in rig.cameras:
+            _check_camera_name(camera.name)
+            metadata = {} if camera.rms_px is None else {RMS_METADATA_KEY: repr(float(camera.rms_px))}
+            self._writer.write_protobuf(
+                calibration_topic(camera.name),
+                camera_calibration(camera, log_time_ns),
+                log_time_ns,
+                channel_metadata=metadata,
+            )
+        self._writer.write_protobuf(TF_TOPIC, rig_transforms(rig, log_time_ns), log_time_ns)
+
+    def _write_json(self, topic: str, schema_name: str, obj: dict, log_time_ns: int) -> None:
+        self._writer.write_json(topic, schema_name, JSON_SCHEMAS[schema_name], obj, log_time_ns)
+
+    def write_keypoints2d(
+        self, camera: str, frame: int, log_time_ns: int, points: np.ndarray, scores: np.ndarray
+    ) -> None:
+        """Write one camera's detections.
+
+        Parameters
+        ----------
+        camera : str
+        frame : int
+            The camera's frame number.
+        log_time_ns : int
+            Capture time of the image.
+        points : array, shape (21, 2)
+            Pixels of the distorted image; a row with NaN is written as null (not detected).
+        scores : array, shape (21,)
+            NaN is written as null.
+        """
+        points = _array(points, (N_KEYPOINTS, 2), "points")
+        scores = _array(scores, (N_KEYPOINTS,), "scores")
+        obj = {
+            "frame": _frame(frame),
+            "camera": _check_camera_name(camera),
+            "points": _nullable_rows(points),
+            "scores": nan_to_none(scores),
+        }
+        self._write_json(keypoints_topic(camera), KEYPOINTS2D_SCHEMA, obj, log_time_ns)
+
+    def write_image(self, camera: str, log_time_ns: int, data: bytes, format: str = "jpeg") -> None:
+        """Write one encoded image (``format`` "jpeg" or "png") on ``/<cam>/image``."""
+        if format not in _IMAGE_FORMATS:
+            raise ValueError(f"image format must be one of {', '.join(_IMAGE_FORMATS)}, got {format!r}")
+        message = CompressedImage(
+            timestamp=_timestamp(int(log_time_ns)),
+            frame_id=_check_camera_name(camera),
+            data=bytes(data),
+            format=format,
+        )
+        self._writer.write_protobuf(image_topic(camera), message, log_time_ns)
+
+    def write_truth(
+        self,
+        frame: int,
+        log_time_ns: int,
+        keypoints3d: np.ndarray,
+        palm_rotation: np.ndarray,
+        palm_translation: np.ndarray,
+        joints: np.ndarray,
+    ) -> None:
+        """Write the ground truth of one frame on ``/truth/keypoints3d`` and ``/truth/hand_state``.
+
+        Parameters
+        ----------
+        frame : int
+        log_time_ns : int
+        keypoints3d : array, shape (21, 3)
+            World metres.
+        palm_rotation : array, shape (3, 3)
+            Palm-to-world rotation.
+        palm_translation : array, shape (3,)
+            Palm-to-world translation, metres.
+        joints : array, shape (20,)
+            Radians, in the order of :data:`mvcap.hand.JOINT_NAMES`.
+        """
+        keypoints3d = _array(keypoints3d, (N_KEYPOINTS, 3), "keypoints3d")
+        rotation = _array(palm_rotation, (3, 3), "palm_rotation")
+        translation = _array(palm_translation, (3,), "palm_translation")
+        joints = _array(joints, (N_JOINTS,), "joints")
+        if not (np.isfinite(rotation).all() and np.isfinite(translation).all() and np.isfinite(joints).all()):
+            raise ValueError("palm pose and joint angles must be finite")
+        self._write_json(
+            TRUTH_KEYPOINTS3D_TOPIC,
+            KEYPOINTS3D_SCHEMA,
+            {"frame": _frame(frame), "points": nan_to_none(keypoints3d)},
+            log_time_ns,
+        )
+        state = {
+            "frame": _frame(frame),
+            "palm": {
+                "rotation": quaternion_xyzw_from_matrix(rotation).tolist(),
+                "translation": translation.tolist(),
+            },
+            "joints": dict(zip(JOINT_NAMES, joints.tolist(), strict=True)),
+        }
+        self._write_json(TRUTH_HAND_STATE_TOPIC, HAND_STATE_SCHEMA, state, log_time_ns)
+
+    def write_detection_truth(
+        self,
+        camera: str,
+        frame: int,
+        log_time_ns: int,
+        points: np.ndarray,
+        outlier: np.ndarray,
+        occluded: np.ndarray,
+    ) -> None:
+        """Write what one simulated detection message should have been on ``/truth/<cam>/keypoints2d``.
+
+        Parameters
+        ----------
+        points : array, shape (21, 2)
+            Noise-free projections (pixels); NaN rows (behind the camera) are written as null.
+        outlier, occluded : array of bool, shape (21,)
+        """
+        points = _array(points, (N_KEYPOINTS, 2), "points")
+        outlier = _array(outlier, (N_KEYPOINTS,), "outlier", dtype=bool)
+        occluded = _array(occluded, (N_KEYPOINTS,), "occluded", dtype=bool)
+        obj = {
+            "frame": _frame(frame),
+            "camera": _check_camera_name(camera),
+            "points": _nullable_rows(points),
+            "outlier": outlier.tolist(),
+            "occluded": occluded.tolist(),
+        }
+        self._write_json(detection_truth_topic(camera), DETECTION_TRUTH_SCHEMA, obj, log_time_ns)
+
+
+# --------------------------------------------------------------------------------------------------
+# Frame grouping
+
+
+def iter_groups(
+    events: Iterable[tuple[int, int, T]], n_cameras: int, tolerance_ns: int
+) -> Iterator[list[tuple[int, T] | None]]:
+    """Group per-camera messages into multi-view frames by capture time, streaming.
+
+    Rule: walk the messages in time order; a group starts at the earliest message not yet
+    assigned (its anchor, time ``t0``) and takes, for every camera, the earliest unassigned
+    message of that camera with time ``<= t0 + tolerance_ns``; at most one per camera. Messages
+    left over (a second message of a camera inside the window) start or join later groups.
+
+    Parameters
+    ----------
+    events : iterable of (time_ns, camera_index, payload)
+        In non-decreasing time order; ``camera_index`` in ``[0, n_cameras)``.
+    n_cameras : int
+    tolerance_ns : int
+        Window length after the anchor, >= 0 (the session default is half a frame period).
+
+    Yields
+    ------
+    group : list of length n_cameras
+        ``(time_ns, payload)`` per camera, None where the camera has no message in the group.
+        Groups come in order of their anchor time.
+
+    Notes
+    -----
+    Memory holds only the messages within one window after the current anchor.
+    """
+    if tolerance_ns < 0:
+        raise ValueError(f"tolerance_ns must be >= 0, got {tolerance_ns}")
+    source = iter(events)
+    pending: deque[tuple[int, int, T]] = deque()
+    exhausted = False
+    previous_time: int | None = None
+
+    def pull() -> bool:
+        nonlocal exhausted, previous_time
+        try:
+            time, camera, payload = next(source)
+        except StopIteration:
+            exhausted = True
+            return False
+        if previous_time is not None and time < previous_time:
+            raise ValueError(f"events must be in time order: {time} after {previous_time}")
+        if not 0 <= camera < n_cameras:
+            raise ValueError(f"camera index {camera} outside [0, {n_cameras})")
+        previous_time = time
+        pending.append((time, camera, payload))
+        return True
+
+    while pending or (not exhausted and pull()):
+        window_end = pending[0][0] + tolerance_ns
+        while not exhausted and pending[-1][0] <= window_end:
+            pull()
+        group: list[tuple[int, T] | None] = [None] * n_cameras
+        left: deque[tuple[int, int, T]] = deque()
+        for time, camera, payload in pending:
+            if time <= window_end and group[camera] is None:
+                group[camera] = (time, payload)
+            else:
+                left.append((time, camera, payload))
+        pending = left
+        yield group
+
+
+def frame_period_from_intervals(intervals: np.ndarray) -> int:
+    """The frame period (ns) from the intervals between consecutive messages of each camera, shape (N,), N > 0.
+
+    The median (robust to dropped frames and late starts), refined by the mean of the intervals within
+    half a median of it (see :meth:`Session.frame_period_ns`).
+    """
+    median = float(np.median(intervals))
+    regular = intervals[np.abs(intervals - median) <= 0.5 * median]
+    return round(float(regular.mean()) if regular.size else median)
+
+
+def group_frames(times: Sequence[np.ndarray | Sequence[int]], tolerance_ns: int) -> np.ndarray:
+    """Group per-camera capture times into multi-view frames (the rule of :func:`iter_groups`).
+
+    Parameters
+    ----------
+    times : sequence of C arrays of int, shape (M_c,) each
+        Capture times (ns) of each camera's messages, in any order.
+    tolerance_ns : int
+
+    Returns
+    -------
+    groups : array of int64, shape (G, C)
+        For each frame and camera, the index into ``times[c]`` of the grouped message, -1 where
+        absent. Rows are in time order.
+    """
+    arrays = [np.asarray(t, dtype=np.int64).reshape(-1) for t in times]
+    all_times = np.concatenate([*arrays, np.zeros(0, np.int64)])
+    cameras = np.concatenate(
+        [np.full(a.size, c, np.int64) for c, a in enumerate(arrays)] + [np.zeros(0, np.int64)]
+    )
+    positions = np.concatenate([np.arange(a.size) for a in arrays] + [np.zeros(0, np.int64)])
+    order = np.lexsort((positions, cameras, all_times))
+    events = zip(all_times[order].tolist(), cameras[order].tolist(), positions[order].tolist(), strict=True)
+    rows = [
+        [-1 if entry is None else entry[1] for entry in group]
+        for group in iter_groups(events, len(arrays), tolerance_ns)
+    ]
+    return np.array(rows, dtype=np.int64).reshape(-1, len(arrays))
+
+
+def _median_time(times: list[int]) -> int:
+    ordered = sorted(times)
+    middle = len(ordered) // 2
+    return ordered[middle] if len(ordered) % 2 else (ordered[middle - 1] + ordered[middle]) // 2
+
+
+# --------------------------------------------------------------------------------------------------
+# Reading
+
+
+def _numbers(value: Any, shape: tuple[int, ...], where: str, what: str) -> np.ndarray:
+    """A JSON list of numbers (null entries become NaN rows) as a float array of ``shape``."""
+    if not isinstance(value, list) or len(value) != shape[0]:
+        raise SessionError(f"{where}: '{what}' must be a list of {shape[0]} entries")
+    filler = math.nan if len(shape) == 1 else [math.nan] * shape[1]
+    rows = [filler if entry is None else entry for entry in value]
+    try:
+        raw = np.array(rows)
+    except (TypeError, ValueError) as exc:
+        raise SessionError(f"{where}: '{what}' entries must be numbers or null") from exc
+    if raw.shape != shape or raw.dtype.kind not in "iuf":
+        raise SessionError(
+            f"{where}: '{what}' must be {shape[0]} entries of {shape[1:] or 'one'} numbers or null"
+        )
+    return raw.astype(np.float64)
+
+
+def _booleans(value: Any, where: str, what: str) -> np.ndarray:
+    if (
+        not isinstance(value, list)
+        or len(value) != N_KEYPOINTS
+        or not all(isinstance(v, bool) for v in value)
+    ):
+        raise SessionError(f"{where}: '{what}' must be a list of {N_KEYPOINTS} booleans")
+    return np.array(value, dtype=bool)
+
+
+def _frame_number(obj: Any, where: str) -> int:
+    if not isinstance(obj, dict):
+        raise SessionError(f"{where}: expected a JSON object")
+    frame = obj.get("frame")
+    if isinstance(frame, bool) or not isinstance(frame, int):
+        raise SessionError(f"{where}: 'frame' must be an integer")
+    return frame
+
+
+@dataclass(frozen=True)
+class _CameraRecord:
+    """What the file says about one camera."""
+
+    image_size: tuple[int, int] | None = None
+    camera: Camera | None = None  # fully calibrated (intrinsics + pose)
+
+
+class Session:
+    """A recorded session, read lazily and streamed.
+
+    Use :meth:`open`. Attributes: ``path``; ``cameras`` (rig order: the order of the cameras in
+    ``/tf``, then the uncalibrated ones sorted by name); ``rig`` (the session's calibration, or the
+    ``calib`` override restricted to the session's cameras; None when some camera has no
+    calibration); ``metadata`` (records by name); ``has_truth``; ``reader`` (the :class:`McapReader`).
+    """
+
+    def __init__(self, path: str | Path, calib: Rig | None = None) -> None:
+        self.path = Path(path)
+        try:
+            self.reader = McapReader(self.path)
+            self._channels = self.reader.channels()
+            self.metadata: dict[str, dict[str, str]] = self.reader.metadata()
+        except McapFormatError as exc:
+            raise SessionError(str(exc)) from exc
+        self._topics = {info.topic: info for info in self._channels}
+        names = {match.group(1) for topic in self._topics if (match := _CAMERA_TOPIC.match(topic))}
+        names -= _RESERVED_NAMES
+        if not names:
+            raise SessionError(
+                f"{self.path}: no camera topics (/<cam>/keypoints2d, /<cam>/image or /<cam>/calibration)"
+            )
+        self._check_schemas(names)
+        tf_order, records = self._read_calibration(names)
+        self.cameras: list[str] = [name for name in tf_order if name in names] + sorted(names - set(tf_order))
+        self._records = {name: records.get(name, _CameraRecord()) for name in self.cameras}
+        self.has_truth = any(topic.startswith("/truth/") for topic in self._topics)
+        self.has_keypoints = any(keypoints_topic(name) in self._topics for name in self.cameras)
+        self.has_images = any(image_topic(name) in self._topics for name in self.cameras)
+        self.calibration_source: str | None
+        if calib is not None:
+            self.rig: Rig | None = self._override(calib)
+            self.calibration_source = "override"
+        elif all(self._records[name].camera is not None for name in self.cameras):
+            self.rig = Rig([self._records[name].camera for name in self.cameras])  # type: ignore[misc]
+            self.calibration_source = "session"
+        else:
+            missing = [name for name in self.cameras if self._records[name].camera is None]
+            if len(missing) < len(self.cameras):
+                log.warning("%s: cameras %s are not calibrated; the session has no rig", self.path, missing)
+            self.rig = None
+            self.calibration_source = None
+        self._frame_period_ns: int | None = None
+
+    @classmethod
+    def open(cls, path: str | Path, calib: Rig | None = None) -> Session:
+        """Open a session file; ``calib`` overrides the session's calibration.
+
+        Raises
+        ------
+        SessionError
+            Not MCAP, empty, truncated, corrupt, no camera topics, a malformed calibration, or a
+            ``calib`` lacking a session camera or disagreeing on its image size.
+        """
+        return cls(path, calib)
+
+    def __repr__(self) -> str:
+        return f"Session({str(self.path)!r}, cameras={self.cameras})"
+
+    # -- opening -----------------------------------------------------------------------------------
+
+    def _check_schemas(self, names: set[str]) -> None:
+        expected = {TF_TOPIC: (TF_SCHEMA, "protobuf")}
+        for name in sorted(names):
+            expected[calibration_topic(name)] = (CALIBRATION_SCHEMA, "protobuf")
+            expected[image_topic(name)] = (IMAGE_SCHEMA, "protobuf")
+            expected[keypoints_topic(name)] = (KEYPOINTS2D_SCHEMA, "json")
+            expected[detection_truth_topic(name)] = (DETECTION_TRUTH_SCHEMA, "json")
+        expected[TRUTH_KEYPOINTS3D_TOPIC] = (KEYPOINTS3D_SCHEMA, "json")
+        expected[TRUTH_HAND_STATE_TOPIC] = (HAND_STATE_SCHEMA, "json")
+        for topic, (schema_name, encoding) in expected.items():
+            info = self._topics.get(topic)
+            if info is not None and (info.schema_name, info.message_encoding) != (schema_name, encoding):
+                raise SessionError(
+                    f"{self.path}: topic {topic} has schema {info.schema_name!r} ({info.message_encoding}), "
+                    f"expected {schema_name!r} ({encoding})"
+                )
+
+    def _messages(self, topics: Iterable[str]) -> Iterator[DecodedMessage]:
+        topics = [topic for topic in topics if topic in self._topics]
+        if not topics:
+            return
+        try:
+            yield from self.reader.iter_messages(topics)
+        except McapFormatError as exc:
+            raise SessionError(str(exc)) from exc
+
+    def _read_calibration(self, names: set[str]) -> tuple[list[str], dict[str, _CameraRecord]]:
+        """Camera order of ``/tf`` and each camera's image size / calibration (first message of each)."""
+        calibrations: dict[str, Any] = {}
+        transforms: dict[str, Any] = {}
+        tf_order: list[str] = []
+        wanted = {calibration_topic(name): name for name in names}
+        pending_calibrations = {topic for topic in wanted if topic in self._topics}
+        has_tf = TF_TOPIC in self._topics
+        messages = self._messages([*pending_calibrations, TF_TOPIC])
+        for topic, _, message in messages:
+            if topic == TF_TOPIC:
+                for transform in message.transforms:
+                    child = transform.child_frame_id
+                    if child not in transforms:
+                        transforms[child] = transform
+                        tf_order.append(child)
+            elif topic in pending_calibrations:
+                calibrations[wanted[topic]] = message
+                pending_calibrations.discard(topic)
+            if not pending_calibrations and (not has_tf or names <= set(transforms)):
+                break
+        messages.close()
+        records = {}
+        for name in names:
+            records[name] = self._camera_record(name, calibrations.get(name), transforms.get(name))
+        return tf_order, records
+
+    def _camera_record(self, name: str, calibration: Any, transform: Any) -> _CameraRecord:
+        if calibration is None:
+            return _CameraRecord()
+        where = f"{self.path}: {calibration_topic(name)}"
+        width, height = int(calibration.width), int(calibration.height)
+        if width <= 0 or height <= 0:
+            raise SessionError(f"{where}: image size must be positive, got {width}x{height}")
+        size = (width, height)
+        K = np.array(calibration.K, dtype=np.float64)
+        if K.size != 9:
+            raise SessionError(f"{where}: K must have 9 values, got {K.size}")
+        if K[0] == 0:  # Foxglove and ROS mark an uncalibrated camera with K[0] == 0
+            return _CameraRecord(image_size=size)
+        D = np.array(calibration.D, dtype=np.float64)
+        model = calibration.distortion_model
+        if model == "plumb_bob" and D.size in (4, 5):
+            dist = D
+        elif model == "rational_polynomial" and D.size == 8:
+            dist = D
+        elif D.size == 0 or not D.any():
+            dist = np.zeros(5)
+        else:
+            raise SessionError(
+                f"{where}: distortion model {model!r} with {D.size} coefficients is not supported "
+                "(use plumb_bob with 5 or rational_polynomial with 8)"
+            )
+        if transform is None:
+            return _CameraRecord(image_size=size)
+        tf_where = f"{self.path}: {TF_TOPIC} transform of {name!r}"
+        if transform.parent_frame_id != WORLD_FRAME:
+            raise SessionError(
+                f"{tf_where}: parent frame is {transform.parent_frame_id!r}; mvcap needs {WORLD_FRAME!r}"
+            )
+        rotation = transform.rotation
+        quaternion = np.array([rotation.x, rotation.y, rotation.z, rotation.w], dtype=np.float64)
+        norm = float(np.linalg.norm(quaternion))
+        if not math.isfinite(norm) or abs(norm - 1) > 1e-6:
+            raise SessionError(f"{tf_where}: rotation is not a unit quaternion (norm {norm:.6g})")
+        centre = np.array([transform.translation.x, transform.translation.y, transform.translation.z])
+        camera_to_world = matrix_from_quaternion_xyzw(quaternion)
+        R = camera_to_world.T
+        rms_text = self.reader.channel_metadata(calibration_topic(name)).get(RMS_METADATA_KEY)
+        try:
+            rms = None if rms_text is None else float(rms_text)
+            camera = Camera(
+                name=name, image_size=size, K=K.reshape(3, 3), dist=dist, R=R, t=-R @ centre, rms_px=rms
+            )
+        except (CalibrationError, ValueError) as exc:
+            raise SessionError(f"{where}: {exc}") from exc
+        return _CameraRecord(image_size=size, camera=camera)
+
+    def _override(self, calib: Rig) -> Rig:
+        missing = [name for name in self.cameras if name not in calib]
+        if missing:
+            raise SessionError(
+                f"--calib: no camera {', '.join(missing)} (session {self.path.name} has cameras "
+                f"{', '.join(self.cameras)}; calibration has {', '.join(calib.names)})"
+            )
+        for name in self.cameras:
+            recorded = self._records[name].image_size
+            if recorded is not None and tuple(calib[name].image_size) != recorded:
+                raise SessionError(
+                    f"--calib: camera {name} is {calib[name].width}x{calib[name].height} but session "
+                    f"{self.path.name} records {recorded[0]}x{recorded[1]} images"
+                )
+        return calib.subset(self.cameras)
+
+    # -- queries -----------------------------------------------------------------------------------
+
+    def channels(self) -> list[ChannelInfo]:
+        """The file's channels (topic, schema name, schema encoding, message encoding, count)."""
+        return list(self._channels)
+
+    def image_size(self, camera: str) -> tuple[int, int] | None:
+        """``(width, height)`` of a camera from the rig or the recorded calibration, None if unknown."""
+        if self.rig is not None:
+            return tuple(self.rig[camera].image_size)  # type: ignore[return-value]
+        return self._records[camera].image_size
+
+    def recorded_camera(self, camera: str) -> Camera | None:
+        """The calibration the file itself holds for ``camera`` (intrinsics and pose), None if incomplete."""
+        return self._records[self._check_camera(camera)].camera
+
+    def message_count(self, topic: str) -> int:
+        info = self._topics.get(topic)
+        return 0 if info is None else info.message_count
+
+    def frame_period_ns(self) -> int:
+        """The frame period from the intervals between consecutive keypoint messages of each camera, ns.
+
+        A session without keypoints (images only, before detection) uses its images instead.
+
+        The median of all cameras' intervals (robust to dropped frames and late starts), refined by
+        the mean of the intervals within half a median of it: within a run of consecutive frames the
+        capture-time jitter telescopes, so the mean is accurate to ``2 * jitter * runs / intervals``
+        where the median alone is only accurate to about the jitter over the square root of the count.
+
+        Raises
+        ------
+        SessionError
+            No camera has two keypoint messages.
+        """
+        if self._frame_period_ns is None:
+            topic_of = keypoints_topic if self.has_keypoints else image_topic
+            topics = [topic_of(name) for name in self.cameras if topic_of(name) in self._topics]
+            try:
+                times = self.reader.log_times(topics) if topics else {}
+            except McapFormatError as exc:
+                raise SessionError(str(exc)) from exc
+            intervals = np.concatenate([np.diff(t) for t in times.values()] + [np.zeros(0, np.int64)])
+            if intervals.size == 0:
+                raise SessionError(
+                    f"{self.path}: cannot tell the frame period: no camera has two keypoint or image messages"
+                )
+            self._frame_period_ns = frame_period_from_intervals(intervals)
+        return self._frame_period_ns
+
+    def default_tolerance_ns(self) -> int:
+        """Half a frame period (0 when the period cannot be determined)."""
+        try:
+            return self.frame_period_ns() // 2
+        except SessionError:
+            return 0
+
+    def iter_frames(self, tolerance_ns: int | None = None, source: str = "keypoints") -> Iterator[MultiViewFrame]:
+        """Stream multi-view frames: per-camera messages grouped by capture time (see :func:`iter_groups`).
+
+        Parameters
+        ----------
+        tolerance_ns : int, optional
+            Grouping window after each frame's first message; default half a frame period.
+        source : {"keypoints", "images"}
+            Group the ``/<cam>/keypoints2d`` messages (points and scores filled in), or the
+            ``/<cam>/image`` messages (``images`` filled in, points and scores NaN: a detector stage
+            finds the keypoints).
+        """
+        if source not in ("keypoints", "images"):
+            raise ValueError(f"source must be 'keypoints' or 'images', got {source!r}")
+        tolerance = self.default_tolerance_ns() if tolerance_ns is None else int(tolerance_ns)
+        topic_of = keypoints_topic if source == "keypoints" else image_topic
+        camera_index = {topic_of(name): c for c, name in enumerate(self.cameras)}
+        n_cameras = len(self.cameras)
+        cameras = tuple(self.cameras)
+        image_counts = [0] * n_cameras
+
+        def events() -> Iterator[tuple[int, int, Any]]:
+            for topic, time, message in self._messages(camera_index):
+                yield time, camera_index[topic], (topic, message)
+
+        for index, group in enumerate(iter_groups(events(), n_cameras, tolerance)):
+            points = np.full((n_cameras, N_KEYPOINTS, 2), np.nan)
+            scores = np.full((n_cameras, N_KEYPOINTS), np.nan)
+            camera_times = np.full(n_cameras, -1, dtype=np.int64)
+            source_frames = np.full(n_cameras, -1, dtype=np.int64)
+            images: list[tuple[bytes, str] | None] = [None] * n_cameras
+            for c, entry in enumerate(group):
+                if entry is None:
+                    continue
+                time, (topic, message) = entry
+                camera_times[c] = time
+                if source == "images":
+                    images[c] = (bytes(message.data), message.format)
+                    source_frames[c] = image_counts[c]
+                    image_counts[c] += 1
+                    continue
+                where = f"{self.path}: {topic} at log time {time}"
+                source_frames[c] = _frame_number(message, where)
+                points[c] = _numbers(message.get("points"), (N_KEYPOINTS, 2), where, "points")
+                scores[c] = _numbers(message.get("scores"), (N_KEYPOINTS,), where, "scores")
+            present = camera_times >= 0
+            yield MultiViewFrame(
+                index=index,
+                timestamp_ns=_median_time(camera_times[present].tolist()),
+                cameras=cameras,
+                points=points,
+                scores=scores,
+                present=present,
+                camera_times_ns=camera_times,
+                source_frames=source_frames,
+                images=tuple(images) if source == "images" else None,
+            )
+
+    def iter_truth(self) -> Iterator[TruthFrame]:
+        """Stream the ground truth of a simulated session, one :class:`TruthFrame` per frame.
+
+        ``/truth/keypoints3d`` and ``/truth/hand_state`` messages are joined on their ``frame``;
+        fields of a topic the file lacks are NaN.
+        """
+        wanted = [
+            topic for topic in (TRUTH_KEYPOINTS3D_TOPIC, TRUTH_HAND_STATE_TOPIC) if topic in self._topics
+        ]
+        pending: dict[int, dict[str, Any]] = {}
+        for topic, time, message in self._messages(wanted):
+            frame = _frame_number(message, f"{self.path}: {topic} at log time {time}")
+            parts = pending.setdefault(frame, {"time": time})
+            parts[topic] = (time, message)
+            if all(name in parts for name in wanted):
+                del pending[frame]
+                yield self._truth_frame(frame, parts)
+        for frame in sorted(pending):
+            yield self._truth_frame(frame, pending[frame])
+
+    def _truth_frame(self, frame: int, parts: dict[str, Any]) -> TruthFrame:
+        keypoints = np.full((N_KEYPOINTS, 3), np.nan)
+        rotation = np.full((3, 3), np.nan)
+        translation = np.full(3, np.nan)
+        joints = np.full(N_JOINTS, np.nan)
+        if TRUTH_KEYPOINTS3D_TOPIC in parts:
+            time, message = parts[TRUTH_KEYPOINTS3D_TOPIC]
+            where = f"{self.path}: {TRUTH_KEYPOINTS3D_TOPIC} at log time {time}"
+            keypoints = _numbers(message.get("points"), (N_KEYPOINTS, 3), where, "points")
+        if TRUTH_HAND_STATE_TOPIC in parts:
+            time, message = parts[TRUTH_HAND_STATE_TOPIC]
+            where = f"{self.path}: {TRUTH_HAND_STATE_TOPIC} at log time {time}"
+            palm, angles = message.get("palm"), message.get("joints")
+            if not isinstance(palm, dict) or not isinstance(angles, dict):
+                raise SessionError(f"{where}: 'palm' and 'joints' must be objects")
+            quaternion = _numbers(palm.get("rotation"), (4,), where, "palm.rotation")
+            if not np.isfinite(quaternion).all() or abs(np.linalg.norm(quaternion) - 1) > 1e-6:
+                raise SessionError(f"{where}: 'palm.rotation' must be a unit quaternion [qx, qy, qz, qw]")
+            rotation = matrix_from_quaternion_xyzw(quaternion)
+            translation = _numbers(palm.get("translation"), (3,), where, "palm.translation")
+            missing = [name for name in JOINT_NAMES if name not in angles]
+            if missing:
+                raise SessionError(f"{where}: 'joints' lacks {', '.join(missing)}")
+            joints = _numbers([angles[name] for name in JOINT_NAMES], (N_JOINTS,), where, "joints")
+        return TruthFrame(
+            frame=frame,
+            timestamp_ns=int(parts["time"]),
+            keypoints3d=keypoints,
+            palm_rotation=rotation,
+            palm_translation=translation,
+            joints=joints,
+        )
+
+    def iter_detection_truth(self, camera: str | None = None) -> Iterator[DetectionTruth]:
+        """Stream ``/truth/<cam>/keypoints2d`` of one camera (or all cameras) in time order."""
+        names = self.cameras if camera is None else [self._check_camera(camera)]
+        topics = {detection_truth_topic(name): name for name in names}
+        for topic, time, message in self._messages(topics):
+            where = f"{self.path}: {topic} at log time {time}"
+            yield DetectionTruth(
+                camera=topics[topic],
+                frame=_frame_number(message, where),
+                timestamp_ns=time,
+                points=_numbers(message.get("points"), (N_KEYPOINTS, 2), where, "points"),
+                outlier=_booleans(message.get("outlier"), where, "outlier"),
+                occluded=_booleans(message.get("occluded"), where, "occluded"),
+            )
+
+    def _check_camera(self, camera: str) -> str:
+        if camera not in self._records:
+            raise SessionError(f"{self.path}: no camera {camera!r} (cameras: {', '.join(self.cameras)})")
+        return camera
+
+    def iter_images(self, camera: str) -> Iterator[tuple[int, bytes, str]]:
+        """Stream ``(log_time_ns, data, format)`` of a camera's encoded images."""
+        for _, time, message in self._messages([image_topic(self._check_camera(camera))]):
+            yield time, bytes(message.data), message.format
+
+
+# --------------------------------------------------------------------------------------------------
+# mvcap info
+
+
+@dataclass(frozen=True, eq=False)
+class CameraSummary:
+    """Per-camera part of :class:`SessionInfo`.
+
+    Attributes
+    ----------
+    coverage : array, shape (21,)
+        Fraction of the session's multi-view frames in which each keypoint is detected in this camera.
+    """
+
+    name: str
+    image_size: tuple[int, int] | None
+    calibrated: bool
+    rms_px: float | None
+    keypoint_messages: int
+    image_messages: int
+    frames_present: int
+    coverage: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class SessionInfo:
+    """What ``mvcap info`` reports about a session.
+
+    ``duration_s`` is the time the frames cover: last minus first frame timestamp plus one frame
+    period. ``calibration`` is "session", "override" (``--calib``) or None.
+    """
+
+    path: Path
+    size_bytes: int
+    library: str
+    cameras: tuple[CameraSummary, ...]
+    calibration: str | None
+    frame_count: int
+    incomplete_frames: int
+    first_frame_ns: int | None
+    last_frame_ns: int | None
+    frame_period_ns: int | None
+    duration_s: float
+    rate_fps: float | None
+    topics: tuple[ChannelInfo, ...]
+    has_truth: bool
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    frame_source: str = "keypoints"  # "images" for a session of images only (2D keypoints still to detect)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready types (``mvcap info --json``); coverage maps keypoint names to fractions."""
+        return {
+            "path": str(self.path),
+            "size_bytes": self.size_bytes,
+            "library": self.library,
+            "calibration": self.calibration,
+            "cameras": [
+                {
+                    "name": camera.name,
+                    "image_size": None if camera.image_size is None else list(camera.image_size),
+                    "calibrated": camera.calibrated,
+                    "rms_px": camera.rms_px,
+                    "keypoint_messages": camera.keypoint_messages,
+                    "image_messages": camera.image_messages,
+                    "frames_present": camera.frames_present,
+                    "coverage": dict(zip(KEYPOINT_NAMES, camera.coverage.tolist(), strict=True)),
+                }
+                for camera in self.cameras
+            ],
+            "frame_source": self.frame_source,
+            "frame_count": self.frame_count,
+            "incomplete_frames": self.incomplete_frames,
+            "first_frame_ns": self.first_frame_ns,
+            "last_frame_ns": self.last_frame_ns,
+            "frame_period_ns": self.frame_period_ns,
+            "duration_s": self.duration_s,
+            "rate_fps": self.rate_fps,
+            "topics": [topic._asdict() for topic in self.topics],
+            "has_truth": self.has_truth,
+            "metadata": self.metadata,
+        }
+
+
+def session_info(path: str | Path, calib: Rig | None = None) -> SessionInfo:
+    """Summarise a session in one streaming pass over its keypoint messages (its images if it has no keypoints).
+
+    Raises
+    ------
+    SessionError
+        As :meth:`Session.open`, or on a malformed keypoint message.
+    """
+    session = Session.open(path, calib=calib)
+    n_cameras = len(session.cameras)
+    present = np.zeros(n_cameras, dtype=np.int64)
+    detected = np.zeros((n_cameras, N_KEYPOINTS), dtype=np.int64)
+    frame_count = incomplete = 0
+    first = last = None
+    source = "images" if session.has_images and not session.has_keypoints else "keypoints"
+    for frame in session.iter_frames(source=source):
+        frame_count += 1
+        incomplete += not frame.complete
+        present += frame.present
+        detected += np.isfinite(frame.points).all(axis=-1)
+        first = frame.timestamp_ns if first is None else first
+        last = frame.timestamp_ns
+    try:
+        period: int | None = session.frame_period_ns()
+    except SessionError:
+        period = None
+    cameras = []
+    for c, name in enumerate(session.cameras):
+        camera = session.rig[name] if session.rig is not None else session.recorded_camera(name)
+        cameras.append(
+            CameraSummary(
+                name=name,
+                image_size=session.image_size(name),
+                calibrated=camera is not None,
+                rms_px=None if camera is None else camera.rms_px,
+                keypoint_messages=session.message_count(keypoints_topic(name)),
+                image_messages=session.message_count(image_topic(name)),
+                frames_present=int(present[c]),
+                coverage=detected[c] / frame_count if frame_count else np.zeros(N_KEYPOINTS),
+            )
+        )
+    span = 0.0 if first is None or last is None else (last - first) / 1e9
+    return SessionInfo(
+        path=session.path,
+        size_bytes=session.reader.size_bytes,
+        library=session.reader.library,
+        cameras=tuple(cameras),
+        calibration=session.calibration_source,
+        frame_count=frame_count,
+        incomplete_frames=incomplete,
+        first_frame_ns=first,
+        last_frame_ns=last,
+        frame_period_ns=period,
+        frame_source=source,
+        duration_s=span + (period / 1e9 if period and frame_count else 0.0),
+        rate_fps=1e9 / period if period else None,
+        topics=tuple(session.channels()),
+        has_truth=session.has_truth,
+        metadata=session.metadata,
+    )
+
+
+def _size_text(size: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if size < 1024 or unit == "GiB":
+            return f"{size} B" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1024  # type: ignore[assignment]
+    raise AssertionError("unreachable")
+
+
+def _shorten(text: str, limit: int = 90) -> str:
+    text = text.replace("\n", " ")
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters; see --json)"
+
+
+def format_info(info: SessionInfo) -> str:
+    """Human-readable description of a session (the output of ``mvcap info``)."""
+    lines = [
+        f"Session      {info.path}  ({_size_text(info.size_bytes)}, written by {info.library or 'unknown'})"
+    ]
+    source = {"session": "from the session", "override": "from --calib"}.get(
+        info.calibration or "", "incomplete"
+    )
+    lines.append(f"Cameras      {len(info.cameras)}  (calibration {source})")
+    name_width = max(len(camera.name) for camera in info.cameras)
+    for camera in info.cameras:
+        size = (
+            "size unknown" if camera.image_size is None else f"{camera.image_size[0]}x{camera.image_size[1]}"
+        )
+        if camera.calibrated:
+            state = "calibrated" + ("" if camera.rms_px is None else f" (rms {camera.rms_px:.3g} px)")
+        else:
+            state = "not calibrated"
+        lines.append(
+            f"  {camera.name:<{name_width}}  {size:>12}  {state:<26} "
+            f"{camera.keypoint_messages} keypoint messages, {camera.image_messages} images"
+        )
+    if info.frame_count:
+        incomplete = f"{info.incomplete_frames} incomplete (some camera missing)"
+        of_images = " of images" if info.frame_source == "images" else ""
+        lines.append(f"Frames       {info.frame_count} multi-view frames{of_images}, {incomplete}")
+        if info.frame_source == "images":
+            lines.append("             no 2D keypoints yet: `mvcap process` runs the hand detector on the images")
+        rate = "unknown" if info.rate_fps is None else f"{info.rate_fps:.3f} fps"
+        period = (
+            "" if info.frame_period_ns is None else f" (frame period {info.frame_period_ns / 1e6:.3f} ms)"
+        )
+        lines.append(f"Duration     {info.duration_s:.3f} s   rate {rate}{period}")
+        first, last = (info.first_frame_ns or 0) / 1e9, (info.last_frame_ns or 0) / 1e9
+        lines.append(f"Time range   {first:.6f} .. {last:.6f} s (log time)")
+    else:
+        lines.append("Frames       0 (no keypoint messages)")
+    lines.append(f"Ground truth {'yes' if info.has_truth else 'no'}")
+    lines.append("Topics")
+    topic_width = max(len(topic.topic) for topic in info.topics)
+    schema_width = max(len(topic.schema_name) for topic in info.topics)
+    for topic in sorted(info.topics, key=lambda topic: topic.topic):
+        lines.append(
+            f"  {topic.topic:<{topic_width}}  {topic.schema_name:<{schema_width}}  "
+            f"{topic.message_encoding:<8} {topic.message_count:>8}"
+        )
+    if info.frame_count:
+        lines.append("Detection coverage (fraction of frames with the keypoint detected)")
+        column = max(6, name_width + 1)
+        label_width = max(len(name) for name in (*KEYPOINT_NAMES, "(camera present)")) + 2
+        lines.append(f"  {'keypoint':<{label_width}}" + "".join(f"{c.name:>{column}}" for c in info.cameras))
+        lines.append(
+            f"  {'(camera present)':<{label_width}}"
+            + "".join(f"{c.frames_present / info.frame_count:>{column}.2f}" for c in info.cameras)
+        )
+        for k, name in enumerate(KEYPOINT_NAMES):
+            lines.append(
+                f"  {name:<{label_width}}" + "".join(f"{c.coverage[k]:>{column}.2f}" for c in info.cameras)
+            )
+        lines.append(
+            f"  {'(all keypoints)':<{label_width}}"
+            + "".join(f"{c.coverage.mean():>{column}.2f}" for c in info.cameras)
+        )
+    session_metadata = info.metadata.get(METADATA_NAME)
+    if session_metadata:
+        lines.append(f"Metadata     {METADATA_NAME}")
+        key_width = max(len(key) for key in session_metadata)
+        lines.extend(f"  {key:<{key_width}}  {_shorten(value)}" for key, value in session_metadata.items())
+    others = [name for name in info.metadata if name != METADATA_NAME]
+    if others:
+        lines.append(f"Other metadata records: {', '.join(others)}")
+    return "\n".join(lines)

@@ -1,0 +1,228 @@
+"""Pipeline definitions: ``pipelines/*.yaml`` into a :class:`Pipeline`, ``--set`` overrides, the stages built.
+
+A definition names a method per slot with its parameters, and a seed; ``config_hash`` identifies it in a run's
+manifest, so a run is up to date only for the same definition (docs/run-format.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mvcap.errors import MvcapError
+from mvcap.files import read_yaml
+from mvcap.formats.session import Session
+from mvcap.pipeline.stages import (
+    SESSION,
+    SLOTS,
+    STAGE_CLASSES,
+    AlternatingSolveStage,
+    ParameterError,
+    Stage,
+    StageContext,
+    check_params,
+)
+
+__all__ = [
+    "DEFAULT_PIPELINE",
+    "PIPELINES_DIR",
+    "VIDEO_PIPELINE",
+    "Pipeline",
+    "PipelineError",
+    "StageConfig",
+    "build_stages",
+    "default_pipeline_path",
+    "frame_source",
+    "load_pipeline",
+    "pipeline_from_dict",
+    "validate",
+    "with_overrides",
+]
+
+PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+
+
+DEFAULT_PIPELINE = PIPELINES_DIR / "hand_multicam.yaml"
+
+
+VIDEO_PIPELINE = PIPELINES_DIR / "hand_video.yaml"
+
+
+class PipelineError(MvcapError):
+    """The pipeline definition, an override or a stage parameter is invalid."""
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    slot: str
+    method: str
+    params: Mapping[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"stage": self.slot, "method": self.method, "params": dict(self.params)}
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """A validated pipeline definition."""
+
+    name: str
+    seed: int
+    stages: tuple[StageConfig, ...]
+    description: str = ""
+    camera_topics: Mapping[str, str] = field(default_factory=dict)  # ROS 2 bag input: camera -> image topic
+
+    def to_dict(self) -> dict[str, Any]:
+        document = {"name": self.name, "description": self.description, "seed": self.seed,
+                    "stages": [s.to_dict() for s in self.stages]}
+        return document | ({"camera_topics": dict(self.camera_topics)} if self.camera_topics else {})
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    @property
+    def config_hash(self) -> str:
+        """SHA-256 of the canonical JSON of the definition (what decides whether a run is up to date)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+    def stage(self, slot: str) -> StageConfig:
+        for stage in self.stages:
+            if stage.slot == slot:
+                return stage
+        raise PipelineError(f"pipeline {self.name!r} has no stage {slot!r}")
+
+
+def pipeline_from_dict(document: object, source: str) -> Pipeline:
+    if not isinstance(document, dict) or not isinstance(document.get("stages"), list):
+        raise PipelineError(f"{source}: expected a mapping with a 'stages' list")
+    unknown = sorted(set(document) - {"name", "description", "seed", "stages", "camera_topics"})
+    if unknown:
+        raise PipelineError(f"{source}: unknown key {', '.join(unknown)}")
+    seed = document.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise PipelineError(f"{source}: seed must be an integer, got {seed!r}")
+    stages = []
+    for entry in document["stages"]:
+        if not isinstance(entry, dict) or "stage" not in entry:
+            raise PipelineError(f"{source}: each stage needs 'stage' (and optionally 'method', 'params'): {entry!r}")
+        extra = sorted(set(entry) - {"stage", "method", "params"})
+        if extra:
+            raise PipelineError(f"{source}: stage {entry['stage']!r} has unknown key {', '.join(extra)}")
+        slot = str(entry["stage"])
+        methods = sorted(m for s, m in STAGE_CLASSES if s == slot)
+        if not methods:
+            raise PipelineError(f"{source}: unknown stage {slot!r} (stages: {', '.join(SLOTS)})")
+        method = str(entry.get("method", methods[0]))
+        if (slot, method) not in STAGE_CLASSES:
+            raise PipelineError(f"{source}: stage {slot!r} has no method {method!r} (methods: {', '.join(methods)})")
+        params = entry.get("params") or {}
+        if not isinstance(params, dict):
+            raise PipelineError(f"{source}: params of stage {slot!r} must be a mapping")
+        try:
+            # Stored with every default filled in, so the manifest and the config hash say exactly what ran.
+            checked = check_params(STAGE_CLASSES[(slot, method)], params)
+        except ParameterError as exc:
+            raise PipelineError(f"{source}: {exc}") from exc
+        stages.append(StageConfig(slot, method, checked))
+    from mvcap.formats.ros2 import parse_camera_topics
+
+    try:
+        camera_topics = parse_camera_topics(document.get("camera_topics") or {}, f"{source}: camera_topics")
+    except MvcapError as exc:
+        raise PipelineError(str(exc)) from exc
+    pipeline = Pipeline(str(document.get("name", Path(source).stem)), seed, tuple(stages),
+                        str(document.get("description", "")), camera_topics)
+    validate(pipeline, source)
+    return pipeline
+
+
+def load_pipeline(path: str | Path = DEFAULT_PIPELINE) -> Pipeline:
+    """Read and validate a pipeline YAML file."""
+    return pipeline_from_dict(read_yaml(path, "pipeline definition", PipelineError), str(path))
+
+
+def with_overrides(pipeline: Pipeline, assignments: Iterable[str], source: str = "--set") -> Pipeline:
+    """Apply ``stage.param=value`` assignments (``value`` parsed as YAML; ``stage.method=name`` too)."""
+    document = pipeline.to_dict()
+    for assignment in assignments:
+        key, sep, raw = assignment.partition("=")
+        slot, dot, name = key.strip().partition(".")
+        if sep and slot == "seed" and not dot:
+            try:
+                document["seed"] = int(raw)
+            except ValueError as exc:
+                raise PipelineError(f"{source} {assignment!r}: seed must be an integer") from exc
+            continue
+        if not sep or not dot or not name:
+            raise PipelineError(f"{source} {assignment!r}: expected stage.param=value (or seed=N)")
+        entries = [e for e in document["stages"] if e["stage"] == slot]
+        if not entries:
+            raise PipelineError(f"{source} {assignment!r}: the pipeline has no stage {slot!r} "
+                                f"(stages: {', '.join(e['stage'] for e in document['stages'])})")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise PipelineError(f"{source} {assignment!r}: cannot parse the value") from exc
+        if name == "method":
+            entries[0]["method"] = value
+            known = STAGE_CLASSES.get((slot, value))
+            entries[0]["params"] = {k: v for k, v in entries[0]["params"].items() if known and k in known.defaults}
+        else:
+            entries[0]["params"][name] = value
+    return pipeline_from_dict(document, source)
+
+
+def validate(pipeline: Pipeline, source: str, available: Iterable[str] = (SESSION,)) -> None:
+    """Check parameters and the chain: every topic a stage reads is written by an earlier stage."""
+    written = set(available)
+    slots = [s.slot for s in pipeline.stages]
+    if len(set(slots)) != len(slots):
+        raise PipelineError(f"{source}: a stage appears twice: {slots}")
+    for config in pipeline.stages:
+        cls = STAGE_CLASSES[(config.slot, config.method)]
+        missing = [topic for topic in cls.reads if topic not in written]
+        if missing:
+            raise PipelineError(f"{source}: stage {config.slot!r} reads {', '.join(missing)}, "
+                                f"which no earlier stage writes")
+        written |= {spec.topic for spec in cls.writes}
+    if "solve" in slots and not {"pose", "ik"} <= set(slots[: slots.index("solve")]):
+        raise PipelineError(f"{source}: stage 'solve' needs 'pose' and 'ik' stages before it")
+
+
+def build_stages(pipeline: Pipeline, context: StageContext) -> list[Stage]:
+    stages: dict[str, Stage] = {}
+    for config in pipeline.stages:
+        cls = STAGE_CLASSES[(config.slot, config.method)]
+        try:
+            if cls is AlternatingSolveStage:
+                stage = cls(config.params, context, stages["pose"], stages["ik"])  # type: ignore[call-arg]
+            else:
+                stage = cls(config.params, context)
+        except ParameterError as exc:
+            raise PipelineError(str(exc)) from exc
+        stages[config.slot] = stage
+    return list(stages.values())
+
+
+def frame_source(pipeline: Pipeline) -> str:
+    """"images" when the pipeline's 2D keypoints come from a detector reading images, else "keypoints"."""
+    config = pipeline.stage("keypoints2d")
+    return "images" if STAGE_CLASSES[(config.slot, config.method)].reads_images else "keypoints"
+
+
+def default_pipeline_path(input_path: str | Path) -> Path:
+    """The pipeline for an input when none is given: a ROS 2 bag or a session of images only runs the detector."""
+    from mvcap.formats.ros2 import is_ros2_bag
+
+    if is_ros2_bag(input_path):
+        return VIDEO_PIPELINE
+    session = Session.open(input_path)
+    return VIDEO_PIPELINE if session.has_images and not session.has_keypoints else DEFAULT_PIPELINE
+
+

@@ -1,0 +1,79 @@
+"""Run folders: their default place, input hashes, the up-to-date check, and atomic replacement."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+import yaml
+
+from mvcap import __version__
+from mvcap.errors import MvcapError
+from mvcap.pipeline.definition import Pipeline
+
+__all__ = [
+    "default_run_dir",
+    "file_sha256",
+    "replace_dir",
+    "run_is_up_to_date",
+    "temporary_run_dir",
+]
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def default_run_dir(session_path: Path) -> Path:
+    return Path("runs") / session_path.stem
+
+
+def run_is_up_to_date(run_dir: Path, input_hash: str, pipeline: Pipeline) -> bool:
+    manifest = run_dir / "manifest.yaml"
+    if not manifest.is_file():
+        return False
+    try:
+        document = yaml.safe_load(manifest.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError):
+        return False
+    return (isinstance(document, dict) and document.get("input_sha256") == input_hash
+            and document.get("config_hash") == pipeline.config_hash
+            and document.get("mvcap_version") == __version__ and not document.get("interrupted"))
+
+
+def _folder_sha256(folder: Path) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        digest.update(path.relative_to(folder).as_posix().encode() + b"\0" + file_sha256(path).encode())
+    return digest.hexdigest()
+
+
+def temporary_run_dir(run_dir: Path) -> Path:
+    try:
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        temporary = run_dir.parent / f".{run_dir.name}.tmp-{os.getpid()}"
+        shutil.rmtree(temporary, ignore_errors=True)
+        temporary.mkdir()
+    except OSError as exc:
+        raise MvcapError(f"{run_dir}: cannot create the run folder ({exc.strerror or exc})") from exc
+    return temporary
+
+
+def replace_dir(temporary: Path, run_dir: Path) -> None:
+    if run_dir.exists():
+        old = run_dir.parent / f".{run_dir.name}.old-{os.getpid()}"
+        os.replace(run_dir, old)
+        os.replace(temporary, run_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(temporary, run_dir)
+
+
+
+

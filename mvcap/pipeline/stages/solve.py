@@ -1,0 +1,280 @@
+"""Slot ``solve``: the two-step iteration, G and L alternated per frame until e stops decreasing.
+
+References
+----------
+Y. Wu and T. S. Huang, "Capturing Articulated Human Hand Motion: A Divide-and-Conquer Approach", ICCV 1999,
+Sec. 3.1.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mvcap.formats.session import quaternion_xyzw_from_matrix
+from mvcap.geometry.pose import lms_rigid
+from mvcap.hand.model import (
+    FINGER_KEYPOINTS,
+    N_JOINTS,
+    PALM_KEYPOINTS,
+    HandModel,
+    clip_to_limits,
+    forward_kinematics,
+)
+from mvcap.hand.objective import FitProblem, unobserved_joints
+from mvcap.pipeline.stages.base import Stage, StageContext, _frame_header
+from mvcap.pipeline.stages.hand_model import HAND_MODEL, hand_model_from_batch
+from mvcap.pipeline.stages.ik import JOINTS, LmIkStage
+from mvcap.pipeline.stages.pose import PALM_POSE, LsPoseStage
+from mvcap.pipeline.stages.triangulate import POINTS3D
+from mvcap.pipeline.topics import Batch, Field, TopicSpec
+
+__all__ = [
+    "ITERATIONS",
+    "STATE",
+    "AlternatingSolveStage",
+    "FrameSolution",
+]
+
+log = logging.getLogger("mvcap.pipeline.stages.solve")
+
+STATE = TopicSpec(
+    "/solve/state", "mvcap.HandSolution",
+    "The frame's solution: palm pose, joint angles, fitted keypoints; null where the frame was not solved.",
+    (
+        Field("solved", (), "bool", "a solution exists for this frame"),
+        Field("rotation", (4,), "float", "palm quaternion x, y, z, w", nullable=True),
+        Field("translation", (3,), "float", "palm translation, metres", nullable=True),
+        Field("angles", (N_JOINTS,), "float", "joint angles, radians (JOINT_NAMES order)", nullable=True),
+        Field("keypoints", (21, 3), "float", "fitted model keypoints, world metres", nullable=True),
+        Field("error", (), "float", "final e (truncated squared 3D residuals plus prior), m^2", nullable=True),
+        Field("n_inliers", (), "int", "observed keypoints within the truncation radius of the solution"),
+        Field("partial", (), "bool", "some joints were constrained by no observed keypoint (held at theta(t-1))"),
+    ),
+)
+
+
+ITERATIONS = TopicSpec(
+    "/solve/iterations", "mvcap.SolveIterations",
+    "The two-step iteration of the frame: e before any step, then after each G and L step (m^2).",
+    (
+        Field("errors", ("*",), "float", "e^0, e^1 (after G), e^2 (after L), ..."),
+        Field("iterations", (), "int", "G+L rounds run"),
+        Field("converged", (), "bool", "stopped because the change of e fell below the threshold"),
+    ),
+)
+
+
+@dataclass
+class FrameSolution:
+    """One frame's result of :class:`AlternatingSolveStage`."""
+
+    rotation: np.ndarray  # (3, 3)
+    translation: np.ndarray  # (3,)
+    angles: np.ndarray  # (20,)
+    inliers: np.ndarray  # (21,) weights of the keypoints within the radius at the solution
+    unobserved: np.ndarray  # (20,) bool: joints held at theta(t-1) by the prior
+    errors: list[float]  # e^0, then after each step
+    iterations: int
+    converged: bool
+
+
+class AlternatingSolveStage(Stage):
+    """The two-step iteration per frame: R, T = G(theta); theta = L(R, T); until e stops decreasing.
+
+    e(R, T, theta) (:mod:`mvcap.hand.objective`) is the sum over the observed keypoints of the truncated squared 3D
+    distance between the model keypoint FK(theta) placed at (R, T) and the triangulated one (truncation radius
+    ``robust_radius_mm``; null gives the plain least-squares e), plus a prior holding joints that no observed
+    keypoint constrains at theta(t-1). It is fixed for the frame, and both operators minimise it. A step is
+    kept only if it does not increase e, so e^0 >= e^1 >= ... holds on every frame (the paper's convergence
+    theorem). The start, the L-first rule, the stopping threshold (a round lowering e by less than
+    n (tolerance_mm)^2) and the restart from a fresh start are described in docs/solve.md.
+    """
+
+    slot, method = "solve", "alternate"
+    defaults: ClassVar[dict[str, Any]] = {
+        "max_iterations": 15, "tolerance_mm": 0.2, "robust_radius_mm": 10.0, "prior_weight": 1e-4,
+        "min_palm_points": 3, "restart_after_unsolved": True, "restart_outliers": 3,
+    }
+    reads = (POINTS3D.topic, HAND_MODEL.topic)
+    writes = (STATE, ITERATIONS, PALM_POSE, JOINTS)
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext, pose: LsPoseStage, ik: LmIkStage) -> None:
+        super().__init__(params, context)
+        self.pose, self.ik = pose, ik
+        self._history: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # solutions of t-2, t-1
+        self._counts = {"frames": 0, "unsolved": 0, "converged": 0, "iterations": 0, "partial": 0}
+
+    def summary(self) -> dict[str, Any]:
+        solved = self._counts["frames"] - self._counts["unsolved"]
+        return {"frames": self._counts["frames"], "unsolved": self._counts["unsolved"],
+                "converged (by the threshold, not the cap)": self._counts["converged"],
+                "mean iterations": round(self._counts["iterations"] / solved, 3) if solved else None,
+                "partial (joints held at t-1)": self._counts["partial"]}
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        points = inputs[POINTS3D.topic]
+        model = self.context.hand
+        if model is None:
+            model = hand_model_from_batch(inputs[HAND_MODEL.topic])
+            self.context.hand = model
+        n = len(points["frame"])
+        state = _frame_header(points) | {
+            "solved": np.zeros(n, bool), "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
+            "angles": np.full((n, N_JOINTS), np.nan), "keypoints": np.full((n, 21, 3), np.nan),
+            "error": np.full(n, np.nan), "n_inliers": np.zeros(n, np.int64), "partial": np.zeros(n, bool),
+        }
+        width = 2 * self.params["max_iterations"] + 2
+        iterations = _frame_header(points) | {
+            "errors": np.full((n, width), np.nan), "iterations": np.zeros(n, np.int64), "converged": np.zeros(n, bool),
+        }
+        pose = _frame_header(points) | {
+            "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
+            "inliers": np.zeros((n, 21), bool), "residual_mm": np.full((n, 21), np.nan),
+        }
+        joints = _frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan),
+                                          "unobserved": np.zeros((n, N_JOINTS), bool)}
+        for i in range(n):
+            result = self._solve_frame(model, points["points"][i], int(points["frame"][i]))
+            self._counts["frames"] += 1
+            if result is None:
+                self._counts["unsolved"] += 1
+                continue
+            self._counts["converged"] += int(result.converged)
+            self._counts["iterations"] += result.iterations
+            self._counts["partial"] += int(result.unobserved.any())
+            keypoints = forward_kinematics(model, result.angles, result.rotation, result.translation)
+            quaternion = quaternion_xyzw_from_matrix(result.rotation)
+            state["solved"][i] = True
+            state["rotation"][i], state["translation"][i] = quaternion, result.translation
+            state["angles"][i], state["keypoints"][i], state["error"][i] = result.angles, keypoints, result.errors[-1]
+            state["n_inliers"][i] = int(np.count_nonzero(result.inliers))
+            state["partial"][i] = result.unobserved.any()
+            iterations["errors"][i, : len(result.errors)] = result.errors
+            iterations["iterations"][i], iterations["converged"][i] = result.iterations, result.converged
+            pose["rotation"][i], pose["translation"][i] = quaternion, result.translation
+            pose["inliers"][i] = result.inliers > 0
+            pose["residual_mm"][i] = np.linalg.norm(keypoints - points["points"][i], axis=-1) * 1e3
+            joints["angles"][i], joints["unobserved"][i] = result.angles, result.unobserved
+        return {STATE.topic: state, ITERATIONS.topic: iterations, PALM_POSE.topic: pose, JOINTS.topic: joints}
+
+    def _problem(self, model: HandModel, observed: np.ndarray) -> tuple[FitProblem, np.ndarray]:
+        weights = np.isfinite(observed[:, 0]).astype(np.float64)
+        if self.ik.params["fingertips_only"]:
+            # The paper's multi-camera variant: only the end-effectors (and the palm) enter e, in both steps.
+            weights[np.setdiff1d(FINGER_KEYPOINTS[:, 1:3], PALM_KEYPOINTS)] = 0.0
+        radius = self.params["robust_radius_mm"]
+        unobserved = unobserved_joints(weights)
+        prior_mean = prior_weights = None
+        if self._history and unobserved.any():
+            prior_mean, prior_weights = self._history[-1][2], self.params["prior_weight"] * unobserved
+        problem = FitProblem(model, observed, weights, None if radius is None else radius * 1e-3,
+                             prior_mean, prior_weights)
+        return problem, unobserved
+
+    def _solve_frame(self, model: HandModel, observed: np.ndarray, frame: int) -> FrameSolution | None:
+        problem, unobserved = self._problem(model, observed)
+        palm_weights = problem.weights[PALM_KEYPOINTS]
+        if np.count_nonzero(palm_weights) < self.params["min_palm_points"]:
+            log.warning("frame %d not solved: %d of 6 palm keypoints triangulated (need %d)", frame,
+                        int(np.count_nonzero(palm_weights)), self.params["min_palm_points"])
+            if self.params["restart_after_unsolved"]:
+                self._history.clear()
+            return None
+        # One seed per step, from the run's seed and the frame number: replaying one frame reproduces it.
+        steps = 2 * self.params["max_iterations"] + 1
+        step_seeds = np.random.SeedSequence([self.context.seed, frame]).generate_state(2 * steps)
+        previous_angles = self._history[-1][2] if self._history else np.zeros(N_JOINTS)
+        if self._history:
+            start = self._start(problem)
+            result = self._iterate(problem, start, self._fingers_out_of_date(problem, *start), step_seeds[:steps])
+        else:
+            result = None
+        if result is None or self._needs_restart(problem, result):
+            # A fresh start: the palm from the palm keypoints alone (LMS over their triples), the fingers by L
+            # first. It catches a frame whose start from t-1 leads into a wrong basin (many outliers left).
+            palm = lms_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights,
+                             seed=int(step_seeds[steps]), outlier_fraction=0.34)
+            if np.all(np.isfinite(palm.rotation)):
+                fresh = self._iterate(problem, (palm.rotation, palm.translation, previous_angles), True,
+                                      step_seeds[steps:])
+                if result is None or fresh.errors[-1] < result.errors[-1]:
+                    result = fresh
+        if result is None:
+            log.warning("frame %d not solved: palm keypoints are degenerate (collinear)", frame)
+            return None
+        self._history = [*self._history[-1:], (result.rotation, result.translation, result.angles)]
+        result.unobserved = unobserved & (problem.prior_weights is not None)
+        return result
+
+    def _needs_restart(self, problem: FitProblem, result: FrameSolution) -> bool:
+        limit = self.params["restart_outliers"]
+        return limit is not None and problem.n_used - int(np.count_nonzero(result.inliers)) >= limit
+
+    def _iterate(self, problem: FitProblem, start: tuple[np.ndarray, np.ndarray, np.ndarray], ik_first: bool,
+                 step_seeds: np.ndarray) -> FrameSolution:
+        """The two-step iteration from a start state (R, T, angles); ``ik_first`` begins with an L step."""
+        rotation, translation, angles = start
+        seeds = self._history[-1][2][None] if self._history else np.zeros((0, N_JOINTS))  # theta(t-1)
+        error = problem.error(rotation, translation, angles)
+        errors = [error]
+        threshold = problem.n_used * (self.params["tolerance_mm"] * 1e-3) ** 2
+
+        def ik_step(step: int) -> None:
+            nonlocal angles, error
+            candidate_angles = self.ik.solve(problem, rotation, translation, angles, seeds, int(step_seeds[step]))
+            candidate = problem.error(rotation, translation, candidate_angles)
+            if candidate <= error:
+                angles, error = candidate_angles, candidate
+            errors.append(error)
+
+        if ik_first:
+            ik_step(0)
+        converged = False
+        rounds = 0
+        for rounds in range(1, self.params["max_iterations"] + 1):
+            round_start = error
+            candidate_rotation, candidate_translation = self.pose.fit(problem, angles, rotation, translation,
+                                                                      int(step_seeds[2 * rounds - 1]))
+            candidate = problem.error(candidate_rotation, candidate_translation, angles)
+            if candidate <= error:
+                rotation, translation, error = candidate_rotation, candidate_translation, candidate
+            errors.append(error)
+            ik_step(2 * rounds)
+            if round_start - error <= threshold:
+                converged = True
+                break
+        inliers = problem.inliers(rotation, translation, problem.keypoints(angles))
+        return FrameSolution(rotation, translation, angles, inliers, np.zeros(N_JOINTS, bool), errors, rounds,
+                             converged)
+
+    @staticmethod
+    def _fingers_out_of_date(problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray
+                             ) -> bool:
+        """The palm keypoints fit the start but some finger keypoint does not: the frame then begins with L.
+
+        G on out-of-date fingers can prefer a wrong palm: with most finger keypoints beyond the radius, a tilted
+        palm that brings one more keypoint within it lowers the truncated e (the paper's hard case).
+        """
+        if problem.radius is None:
+            return False
+        outside = (problem.weights > 0) & (problem.inliers(rotation, translation, problem.keypoints(angles)) == 0)
+        return not outside[PALM_KEYPOINTS].any() and outside.any()
+
+    def _start(self, problem: FitProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The start of frame t: the solution of t-1, or its constant-velocity extrapolation if that fits better."""
+        previous = self._history[-1]
+        if len(self._history) < 2:
+            return previous
+        (rotation_0, translation_0, angles_0), (rotation_1, translation_1, angles_1) = self._history
+        angles = clip_to_limits(2 * angles_1 - angles_0)
+        if problem.model.couple_dip:
+            angles = problem.model.expand(problem.model.free(angles))
+        predicted = (rotation_1 @ rotation_0.T @ rotation_1, 2 * translation_1 - translation_0, angles)
+        return predicted if problem.error(*predicted) < problem.error(*previous) else previous
+
+

@@ -1,0 +1,48 @@
+"""Slot ``sync``: the session's multi-view frames, grouped by capture time (``/sync/frames``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+from mvcap.pipeline.stages.base import SESSION, Stage, _frame_header
+from mvcap.pipeline.topics import Batch, Field, TopicSpec
+
+__all__ = [
+    "SYNC_FRAMES",
+    "SyncStage",
+]
+
+SYNC_FRAMES = TopicSpec(
+    "/sync/frames", "mvcap.SyncFrame",
+    "Multi-view frame: which cameras contributed a message, at what capture time.",
+    (
+        Field("present", ("C",), "bool", "camera had a keypoint message in this frame"),
+        Field("camera_times_ns", ("C",), "int", "capture time per camera, ns (-1 if absent)"),
+        Field("source_frames", ("C",), "int", "the message's own frame number per camera (-1 if absent)"),
+    ),
+    per_camera_names=True,
+)
+
+
+class SyncStage(Stage):
+    """Group per-camera keypoint messages into multi-view frames by capture time.
+
+    The grouping itself is :meth:`mvcap.formats.session.Session.iter_frames` (documented in
+    docs/session-format.md); this stage records its result.
+    """
+
+    slot, method = "sync", "time"
+    defaults: ClassVar[dict[str, Any]] = {"tolerance_ms": None}
+    reads = (SESSION,)
+    writes = (SYNC_FRAMES,)
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        frames = inputs[SESSION]
+        return {SYNC_FRAMES.topic: _frame_header(frames) | {
+            "present": frames["present"],
+            "camera_times_ns": frames["camera_times_ns"],
+            "source_frames": frames["source_frames"],
+        }}
+
+
