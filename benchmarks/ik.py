@@ -129,12 +129,13 @@ def triangulated(session: Path, folder: Path, rig: Rig, name: str) -> Recorded:
 
 
 def solve_session(recorded: Recorded, rig: Rig, ik: str, fingertips_only: bool) -> Trace:
-    """The solve stage with a fresh solver, frame by frame in order; each ``_solve_frame`` call timed."""
+    """The solve stage with a fresh solver, frame by frame in order; each ``solve_frame`` call timed."""
     pipeline = load_pipeline()
     context = StageContext(rig=rig, seed=pipeline.seed, hand=recorded.model)
     pose = STAGE_CLASSES[("pose", "lms")](pipeline.stage("pose").params, context)
     ik_stage = STAGE_CLASSES[("ik", ik)]({"fingertips_only": fingertips_only}, context)
-    solver = STAGE_CLASSES[("solve", "alternate")](pipeline.stage("solve").params, context, pose, ik_stage)
+    solver = STAGE_CLASSES[("solve", "alternate")](pipeline.stage("solve").params, context,
+                                                         {"pose": pose, "ik": ik_stage})
     n = len(recorded.frames)
     out = Trace(np.zeros(n), np.full(n, np.nan), np.full((n, 5), np.nan), *(np.full(n, np.nan) for _ in range(3)),
                 np.zeros(n, bool), np.full(n, np.nan), np.full(n, np.nan), [np.zeros(0)] * n)  # fmt: skip
@@ -142,9 +143,9 @@ def solve_session(recorded: Recorded, rig: Rig, ik: str, fingertips_only: bool) 
         # The same e the frame will minimise (same history, hence the same prior), built outside the timing.
         problem, _ = solver._problem(recorded.model, observed)
         start = time.perf_counter()
-        result = solver._solve_frame(recorded.model, observed, int(frame))
+        result = solver.solve_frame(recorded.model, observed, int(frame))
         out.ms[i] = (time.perf_counter() - start) * 1e3
-        if result is None:
+        if not result:
             continue
         fitted = forward_kinematics(recorded.model, result.angles, result.rotation, result.translation)
         squared = (result.angles - truth.joints) ** 2
@@ -388,7 +389,7 @@ def main(argv: list[str] | None = None) -> None:
         "t-1, a fresh solver per method), pose = lms, default solve parameters, every method on the same points. "
         f"Recovered: joint-angle RMSE (20 joints) <= {RECOVERED_DEG:g} deg. RMS fit: sqrt(e / n) with e the "
         "frame's final truncated error and n the keypoints in e (21 when all are triangulated; 6 palm + 5 tips "
-        "for fingertips only). Joint RMSE and palm rotation in deg. Solve ms: one `_solve_frame` call, this run.\n\n"
+        "for fingertips only). Joint RMSE and palm rotation in deg. Solve ms: one `solve_frame` call, this run.\n\n"
         + table(quality_header, quality_rows)
         + f"\n\nSolve time on the demo (all keypoints), {args.repeats} runs, median ms per frame of each run:\n\n"
         + table(["IK", "per-run medians ms", "median of medians ms", "ratio to ga per run", "median ratio"],

@@ -126,7 +126,7 @@ def solver(pose: str = "lms", ik: str = "ga", **solve_params):
     context = StageContext(rig=load_rig(RIG), seed=0, hand=model)
     pose_stage = STAGE_CLASSES[("pose", pose)]({}, context)
     ik_stage = STAGE_CLASSES[("ik", ik)]({}, context)
-    return model, STAGE_CLASSES[("solve", "alternate")](solve_params, context, pose_stage, ik_stage)
+    return model, STAGE_CLASSES[("solve", "alternate")](solve_params, context, {"pose": pose_stage, "ik": ik_stage})
 
 
 @pytest.fixture(scope="module")
@@ -143,7 +143,7 @@ def palm_errors(truth_frames: list, fraction: float, pose: str) -> tuple[np.ndar
         observed = truth.keypoints3d + rng.normal(0.0, 0.001 / np.sqrt(3), (21, 3))  # 1 mm RMS
         replaced = rng.choice(21, round(fraction * 21), replace=False)
         observed[replaced] += rng.normal(0.0, 0.04, (len(replaced), 3))  # ~7 cm away
-        result = solve._solve_frame(model, observed, truth.frame)
+        result = solve.solve_frame(model, observed, truth.frame)
         cosine = (np.trace(result.rotation.T @ truth.palm_rotation) - 1) / 2
         rotation_errors.append(np.rad2deg(np.arccos(np.clip(cosine, -1, 1))))
         translation_errors.append(np.linalg.norm(result.translation - truth.palm_translation) * 1e3)
@@ -164,12 +164,12 @@ def test_palm_pose_with_forty_percent_outlier_correspondences(truth_frames: list
 def test_occluded_fingertip_is_held_at_the_previous_angles(truth_frames: list):
     model, solve = solver()
     first, second = truth_frames[40], truth_frames[41]
-    solve._solve_frame(model, first.keypoints3d, first.frame)
+    solve.solve_frame(model, first.keypoints3d, first.frame)
     previous = solve._history[-1][2]
     observed = second.keypoints3d.copy()
     observed[FINGER_KEYPOINTS[1, 2:]] = np.nan  # index DIP and tip occluded
-    result = solve._solve_frame(model, observed, second.frame)
-    assert result is not None and np.flatnonzero(result.unobserved).tolist() == [6, 7]
+    result = solve.solve_frame(model, observed, second.frame)
+    assert result and np.flatnonzero(result.unobserved).tolist() == [6, 7]
     resolution = np.deg2rad(110.0) / 255  # PIP range over the 8-bit grid
     assert abs(result.angles[6] - previous[6]) <= resolution
     others = np.setdiff1d(np.arange(20), [6, 7])

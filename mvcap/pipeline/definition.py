@@ -22,7 +22,6 @@ from mvcap.pipeline.stages import (
     SESSION,
     SLOTS,
     STAGE_CLASSES,
-    AlternatingSolveStage,
     ParameterError,
     Stage,
     StageContext,
@@ -191,8 +190,12 @@ def validate(pipeline: Pipeline, source: str, available: Iterable[str] = (SESSIO
             raise PipelineError(f"{source}: stage {config.slot!r} reads {', '.join(missing)}, "
                                 f"which no earlier stage writes")
         written |= {spec.topic for spec in cls.writes}
-    if "solve" in slots and not {"pose", "ik"} <= set(slots[: slots.index("solve")]):
-        raise PipelineError(f"{source}: stage 'solve' needs 'pose' and 'ik' stages before it")
+    for position, config in enumerate(pipeline.stages):
+        needed = STAGE_CLASSES[(config.slot, config.method)].operators
+        missing = [slot for slot in needed if slot not in slots[:position]]
+        if missing:
+            raise PipelineError(f"{source}: stage {config.slot!r} needs {' and '.join(map(repr, missing))} "
+                                f"stage{'s' if len(missing) > 1 else ''} before it")
 
 
 def build_stages(pipeline: Pipeline, context: StageContext) -> list[Stage]:
@@ -200,10 +203,7 @@ def build_stages(pipeline: Pipeline, context: StageContext) -> list[Stage]:
     for config in pipeline.stages:
         cls = STAGE_CLASSES[(config.slot, config.method)]
         try:
-            if cls is AlternatingSolveStage:
-                stage = cls(config.params, context, stages["pose"], stages["ik"])  # type: ignore[call-arg]
-            else:
-                stage = cls(config.params, context)
+            stage = cls(config.params, context, {slot: stages[slot] for slot in cls.operators})
         except ParameterError as exc:
             raise PipelineError(str(exc)) from exc
         stages[config.slot] = stage

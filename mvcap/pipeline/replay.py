@@ -23,7 +23,7 @@ from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import rig_from_dict
 from mvcap.formats.session import Session
 from mvcap.geometry.camera import CalibrationError
-from mvcap.pipeline.definition import PipelineError, pipeline_from_dict, with_overrides
+from mvcap.pipeline.definition import Pipeline, PipelineError, pipeline_from_dict, with_overrides
 from mvcap.pipeline.runner import (
     BATCH_FRAMES,
     RunInput,
@@ -34,14 +34,13 @@ from mvcap.pipeline.runner import (
     replace_dir,
     temporary_run_dir,
 )
-from mvcap.pipeline.stages import SESSION, TOPICS, Stage, StageContext
+from mvcap.pipeline.stages import SESSION, STAGE_CLASSES, TOPICS, Stage, StageContext
 from mvcap.pipeline.topics import Batch
 from mvcap.progress import log_to_file
 
 __all__ = ["read_run_topic", "replay_run"]
 
 log = logging.getLogger("mvcap.pipeline.replay")
-OPERATORS = ("pose", "ik")
 
 
 def read_run_topic(reader: McapReader, topic: str, n_cameras: int) -> Batch:
@@ -52,13 +51,19 @@ def read_run_topic(reader: McapReader, topic: str, n_cameras: int) -> Batch:
     return TOPICS[topic].batch([m for _, _, m in reader.iter_messages([topic])], n_cameras, str(reader.path))
 
 
-def _stages_to_run(slots: Sequence[str], stage: str, only: bool) -> list[str]:
-    start = slots.index(stage)
+def _stages_to_run(pipeline: Pipeline, stage: str, only: bool) -> list[str]:
+    """The slots a replay of ``stage`` re-runs: it and every later one, or (``only``) it with its composition.
+
+    A stage that composes operators (solve: pose and ik) runs with them, and an operator runs inside the stage
+    composing it, so ``--only`` on any of them re-runs the whole composition.
+    """
+    slots = [s.slot for s in pipeline.stages]
     if not only:
-        return list(slots[start:])
-    if stage in OPERATORS or stage == "solve":
-        return [s for s in slots if s in (*OPERATORS, "solve")]
-    return [stage]
+        return slots[slots.index(stage):]
+    composed = {s.slot: set(STAGE_CLASSES[(s.slot, s.method)].operators) for s in pipeline.stages}
+    group = {stage} | composed[stage] | {slot for slot, parts in composed.items() if stage in parts}
+    group |= {part for slot in group for part in composed[slot]}
+    return [s for s in slots if s in group]
 
 
 def _recorded_batches(
@@ -137,7 +142,7 @@ def replay_run(
     slots = [s.slot for s in pipeline.stages]
     if stage not in slots:
         raise PipelineError(f"{run_mcap}: the run's pipeline has no stage {stage!r} (stages: {', '.join(slots)})")
-    rerun = _stages_to_run(slots, stage, only)
+    rerun = _stages_to_run(pipeline, stage, only)
     run_dir = Path(run_dir) if run_dir is not None else run_mcap.parent.with_name(
         f"{run_mcap.parent.name}-replay-{stage}")
     temporary = temporary_run_dir(run_dir)

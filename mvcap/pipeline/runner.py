@@ -55,12 +55,7 @@ from mvcap.pipeline.run_folder import (
     run_is_up_to_date,
     temporary_run_dir,
 )
-from mvcap.pipeline.stages import (
-    SESSION,
-    STATE,
-    Stage,
-    StageContext,
-)
+from mvcap.pipeline.stages import SESSION, STATE, SessionWideStage, Stage, StageContext
 from mvcap.pipeline.topics import Batch, TopicSpec
 from mvcap.pipeline.writer import RunWriter
 from mvcap.progress import log_to_file, progress
@@ -334,30 +329,67 @@ def session_input(session: Session, pipeline: Pipeline, input_hash: str, batch_f
 
 def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Stage], context: StageContext,
             summary: RunSummary, extra_metadata: Mapping[str, str] | None = None) -> None:
-    """Run ``stages`` over ``source`` and write run.mcap, hand.csv and manifest.yaml into ``context.run_dir``."""
+    """Run ``stages`` over ``source`` and write run.mcap, hand.csv and manifest.yaml into ``context.run_dir``.
+
+    The steps: a first pass for a session-wide stage (the subject's hand), the run.mcap with its metadata, the
+    main pass (every batch through every stage, each output logged), then the layout, the log's figures and the
+    manifest.
+    """
     out = context.run_dir
     assert out is not None
     started = time.perf_counter()
     log.info("mvcap %s: pipeline %s on %s (%d cameras)", __version__, pipeline.name, source.label, len(rig))
-    timings = {stage.slot: 0.0 for stage in stages}
+    chain = _StageChain(stages, source.recorded)
     n_batches = -(-source.n_frames_hint // source.batch_frames)
+    _first_pass(source, chain, n_batches)
+    writer = _open_run_mcap(out / "run.mcap", source, rig, pipeline, extra_metadata)
+    interrupted = _main_pass(source, rig, chain, writer, summary, n_batches)
+    for stage in stages:
+        stage.finish()
+    writer.mcap.close()
+    from mvcap.viz.layout import save_foxglove_layout
 
-    def run_stages(inputs: dict[str, Batch], upto: Sequence[Stage]) -> dict[str, Batch]:
-        outputs = dict(source.recorded) | inputs
-        for stage in upto:
+    save_foxglove_layout(out / "layout.json", rig.names)
+    summary.interrupted = interrupted
+    summary.wall_time_s = time.perf_counter() - started
+    summary.stage_time_s = {slot: round(seconds, 3) for slot, seconds in chain.timings.items()}
+    summary.stage_summaries = {stage.slot: stage.summary() for stage in stages if stage.summary()}
+    _log_figures(summary, chain.timings)
+    _write_manifest(out, source, rig, pipeline, summary, extra_metadata)
+
+
+class _StageChain:
+    """The stages in order, timed: a batch of inputs through all of them, or through those before one."""
+
+    def __init__(self, stages: Sequence[Stage], recorded: Mapping[str, Batch]) -> None:
+        self.stages, self.recorded = list(stages), dict(recorded)
+        self.timings = {stage.slot: 0.0 for stage in stages}
+
+    def run(self, inputs: Mapping[str, Batch], upto: Sequence[Stage] | None = None) -> dict[str, Batch]:
+        outputs = self.recorded | dict(inputs)
+        for stage in self.stages if upto is None else upto:
             begin = time.perf_counter()
             outputs |= stage.process(outputs)
-            timings[stage.slot] += time.perf_counter() - begin
+            self.timings[stage.slot] += time.perf_counter() - begin
         return outputs
 
-    wide = [i for i, stage in enumerate(stages) if stage.session_wide]
-    if wide:
-        first = wide[0]
-        log.info("first pass: measuring the subject's hand over the whole session")
-        for inputs in progress(source.batches(), total=n_batches, description="first pass"):
-            stages[first].accumulate(run_stages(inputs, stages[:first]))  # type: ignore[attr-defined]
 
-    writer = RunWriter(out / "run.mcap", rig, source.start_ns)
+def _first_pass(source: RunInput, chain: _StageChain, n_batches: int) -> None:
+    """Feed the first session-wide stage every batch of the stages before it (nothing to do without one)."""
+    wide = [i for i, stage in enumerate(chain.stages) if isinstance(stage, SessionWideStage)]
+    if not wide:
+        return
+    accumulating = chain.stages[wide[0]]
+    assert isinstance(accumulating, SessionWideStage)
+    log.info("first pass: measuring the subject's hand over the whole session")
+    for inputs in progress(source.batches(), total=n_batches, description="first pass"):
+        accumulating.accumulate(chain.run(inputs, chain.stages[: wide[0]]))
+
+
+def _open_run_mcap(path: Path, source: RunInput, rig: Rig, pipeline: Pipeline,
+                   extra_metadata: Mapping[str, str] | None) -> RunWriter:
+    """The run writer, with the run's metadata (what replay needs: the pipeline and the rig) and the input's."""
+    writer = RunWriter(path, rig, source.start_ns)
     writer.mcap.add_metadata("mvcap.run", {
         "mvcap_version": __version__, "pipeline": pipeline.name, "pipeline_yaml": pipeline.to_yaml(),
         "config_hash": pipeline.config_hash, "input": source.label, "input_sha256": source.input_sha256,
@@ -366,15 +398,23 @@ def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Sta
     })
     for name, record in source.metadata.items():
         writer.mcap.add_metadata(name, record)
+    return writer
+
+
+def _main_pass(source: RunInput, rig: Rig, chain: _StageChain, writer: RunWriter, summary: RunSummary,
+               n_batches: int) -> bool:
+    """Every batch through every stage, its outputs, pass-through records, scene and metrics logged in time order.
+
+    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first.
+    """
     passthrough = source.passthrough()
     pending_raw = next(passthrough, None)
     truth = _TruthMatcher(source.truth() if source.truth else iter(()), source.tolerance_ns)
-    logged = _logged_topics(stages)
-    interrupted = False
+    logged = _logged_topics(chain.stages)
     try:
         with _Interrupt() as interrupt:
             for inputs in progress(source.batches(), total=n_batches, description="process"):
-                outputs = run_stages(inputs, stages)
+                outputs = chain.run(inputs)
                 end_ns = _batch_end_ns(inputs)
                 while pending_raw is not None and pending_raw[2].log_time <= end_ns:
                     writer.raw(*pending_raw)
@@ -390,33 +430,24 @@ def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Sta
                     summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
                 summary.frames_total += len(next(iter(inputs.values()))["frame"])
                 if interrupt.requested:
-                    interrupted = True
-                    break
-        if not interrupted:
-            while pending_raw is not None:
-                writer.raw(*pending_raw)
-                pending_raw = next(passthrough, None)
+                    return True
+        while pending_raw is not None:
+            writer.raw(*pending_raw)
+            pending_raw = next(passthrough, None)
     except KeyboardInterrupt:
-        interrupted = True
-    for stage in stages:
-        stage.finish()
-    writer.mcap.close()
-    from mvcap.viz.layout import save_foxglove_layout
+        return True
+    return False
 
-    save_foxglove_layout(out / "layout.json", rig.names)
-    summary.interrupted = interrupted
-    summary.wall_time_s = time.perf_counter() - started
-    summary.stage_time_s = {slot: round(seconds, 3) for slot, seconds in timings.items()}
-    summary.stage_summaries = {stage.slot: stage.summary() for stage in stages if stage.summary()}
+
+def _log_figures(summary: RunSummary, timings: Mapping[str, float]) -> None:
     for slot, seconds in timings.items():
         log.info("stage %-12s %8.3f s  %s", slot, seconds, summary.stage_summaries.get(slot, ""))
     unsolved = summary.frames_total - summary.frames_solved
     log.info("%d/%d frames solved%s", summary.frames_solved, summary.frames_total,
              f" ({unsolved} unsolved: reasons above)" if unsolved else "")
-    if interrupted:
+    if summary.interrupted:
         log.warning("interrupted after %d frames: run.mcap is closed and valid and holds those frames",
                     summary.frames_total)
-    _write_manifest(out, source, rig, pipeline, summary, extra_metadata)
 
 
 def _batch_end_ns(inputs: Mapping[str, Batch]) -> int:

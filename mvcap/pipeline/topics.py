@@ -25,6 +25,7 @@ __all__ = ["Batch", "Field", "TopicSpec", "concat_batches", "slice_batch"]
 Batch = dict[str, np.ndarray]
 Kind = Literal["float", "int", "bool"]
 _DTYPES: dict[str, type] = {"float": np.float64, "int": np.int64, "bool": np.bool_}
+_KINDS: dict[str, type] = {"float": np.floating, "int": np.integer, "bool": np.bool_}
 
 
 @dataclass(frozen=True)
@@ -95,8 +96,39 @@ class TopicSpec:
             "required": list(properties),
         }
 
+    def check(self, batch: Batch, n_cameras: int | None = None) -> None:
+        """Check a batch against the declaration: every field present, of its kind and per-frame shape.
+
+        Parameters
+        ----------
+        batch : dict of str to array
+            ``frame`` (B,), ``timestamp_ns`` (B,) and each declared field, shape (B, *field.shape).
+        n_cameras : int, optional
+            Resolves the ``"C"`` dimensions; unchecked when None.
+
+        Raises
+        ------
+        MvcapError
+            Naming the topic, the field and what is wrong.
+        """
+        declared = (Field("frame", (), "int", ""), Field("timestamp_ns", (), "int", ""), *self.fields)
+        n_frames = len(batch["frame"]) if "frame" in batch else None
+        for spec in declared:
+            if spec.name not in batch:
+                raise MvcapError(f"{self.topic}: the batch has no field {spec.name!r}")
+            values = np.asarray(batch[spec.name])
+            if not np.issubdtype(values.dtype, _KINDS[spec.kind]):
+                raise MvcapError(f"{self.topic}: {spec.name} is {values.dtype}, not {spec.kind}")
+            expected = [n_frames, *(None if d == "*" or (d == "C" and n_cameras is None) else
+                                    n_cameras if d == "C" else d for d in spec.shape)]
+            if values.ndim != len(expected) or any(e is not None and e != n for e, n in zip(expected, values.shape,
+                                                                                             strict=True)):
+                shape = ", ".join("*" if e is None else str(e) for e in expected)
+                raise MvcapError(f"{self.topic}: {spec.name} has shape {values.shape}, not ({shape})")
+
     def messages(self, batch: Batch, cameras: Sequence[str] = ()) -> Iterator[tuple[int, dict[str, Any]]]:
-        """Per-frame ``(log_time_ns, message)`` pairs of a batch, in frame order."""
+        """Per-frame ``(log_time_ns, message)`` pairs of a batch, in frame order (checked by :meth:`check`)."""
+        self.check(batch, len(cameras) if self.per_camera_names else None)
         frames, times = batch["frame"].tolist(), batch["timestamp_ns"].tolist()
         columns = [(f.name, batch[f.name], f.kind, "*" in f.shape) for f in self.fields]
         camera_list = list(cameras)

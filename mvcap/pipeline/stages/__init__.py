@@ -27,7 +27,18 @@ ICCV 1999, Sec. 3.1 (the two-step iteration).
 
 from __future__ import annotations
 
-from mvcap.pipeline.stages.base import SESSION, OperatorStage, ParameterError, Stage, StageContext, check_params
+from mvcap.pipeline.stages.base import (
+    SESSION,
+    IkOperator,
+    OperatorStage,
+    ParameterError,
+    PoseOperator,
+    SessionWideStage,
+    Stage,
+    StageContext,
+    check_params,
+    frame_header,
+)
 from mvcap.pipeline.stages.export import CsvExportStage, csv_header, reprojection_rms
 from mvcap.pipeline.stages.hand_model import (
     HAND_MODEL,
@@ -66,6 +77,7 @@ __all__ = [
     "FrameSolution",
     "GaIkStage",
     "GaLmIkStage",
+    "IkOperator",
     "LmIkStage",
     "LmsPoseStage",
     "LsPoseStage",
@@ -73,8 +85,10 @@ __all__ = [
     "MediapipeKeypointsStage",
     "OperatorStage",
     "ParameterError",
+    "PoseOperator",
     "RecordedKeypointsStage",
     "RobustTriangulateStage",
+    "SessionWideStage",
     "Stage",
     "StageContext",
     "SyncStage",
@@ -82,6 +96,7 @@ __all__ = [
     "UndistortStage",
     "check_params",
     "csv_header",
+    "frame_header",
     "hand_model_batch",
     "hand_model_from_batch",
     "reprojection_rms",

@@ -7,26 +7,32 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+import numpy as np
+
+from mvcap.errors import MvcapError
 from mvcap.geometry.camera import Rig
-from mvcap.hand.model import (
-    HandModel,
-)
+from mvcap.hand.model import HandModel
+from mvcap.hand.objective import FitProblem
 from mvcap.pipeline.topics import Batch, TopicSpec
 
 __all__ = [
     "SESSION",
+    "IkOperator",
     "OperatorStage",
     "ParameterError",
+    "PoseOperator",
+    "SessionWideStage",
     "Stage",
     "StageContext",
     "check_params",
+    "frame_header",
 ]
 
 SESSION = "session"  # pseudo-topic: the recorded session itself (multi-view frames of 2D keypoints)
 
 
-class ParameterError(ValueError):
-    """A stage parameter has the wrong type or value (the pipeline turns it into an MvcapError)."""
+class ParameterError(MvcapError, ValueError):
+    """A stage parameter has the wrong type or value; the message names the stage, the parameter and the value."""
 
 
 @dataclass
@@ -46,19 +52,56 @@ class StageContext:
 
 
 class Stage:
-    """A pipeline stage: declared topics and parameters, and a batch-in, batch-out ``process``."""
+    """A pipeline stage: declared topics, parameters and operators, and a batch-in, batch-out ``process``.
+
+    A stage reads the topics named in ``reads`` (or :data:`SESSION`, the recorded session) from the batches
+    the runner gives it and returns the topics declared in ``writes``, arrays with a leading frame axis; it never
+    touches MCAP or the run folder's other files (the runner logs every declared output). ``defaults`` declares
+    every parameter with its default, which also gives its type (:func:`check_params`). ``operators`` declares
+    the other stages it composes, by slot, with the protocol each must follow: the solve stage composes a
+    :class:`PoseOperator` and an :class:`IkOperator`, and the runner builds and hands them to it like any
+    stage's inputs.
+
+    Examples
+    --------
+    A new method for a slot is a class in that slot's module (here ``mvcap/pipeline/stages/triangulate.py``)
+    and one entry in :data:`mvcap.pipeline.stages.STAGE_CLASSES`::
+
+        class MidpointTriangulateStage(_TriangulateStage):
+            # Each keypoint at the midpoint of the two closest rays of its views.
+
+            method = "midpoint"
+            defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
+
+            def process(self, inputs):
+                normalized = inputs[NORMALIZED.topic]
+                points = ...  # (B, 21, 3) world metres, NaN where fewer than min_views views
+                return {POINTS3D.topic: frame_header(normalized) | {"points": points, ...}}
+
+    after which a pipeline YAML selects it with ``- {stage: triangulate, method: midpoint, params:
+    {min_views: 3}}``, ``--set triangulate.min_views=3`` overrides its parameter, and
+    ``tests/test_stage_contract.py`` checks its outputs against ``writes``.
+    """
 
     slot: ClassVar[str]
     method: ClassVar[str]
     defaults: ClassVar[dict[str, Any]] = {}
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[TopicSpec, ...]] = ()
-    session_wide: ClassVar[bool] = False  # needs every frame's input before its output (a first pass)
+    #: slot -> protocol of the stages this one composes (built before it, passed to ``__init__``).
+    operators: ClassVar[dict[str, type[Stage]]] = {}
     reads_images: ClassVar[bool] = False  # takes the session's images (frames grouped from /<cam>/image)
 
-    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
+    def __init__(self, params: Mapping[str, Any], context: StageContext,
+                 operators: Mapping[str, Stage] | None = None) -> None:
         self.params = check_params(type(self), params)
         self.context = context
+        self.operators = dict(operators or {})
+        for slot, protocol in type(self).operators.items():
+            given = self.operators.get(slot)
+            if not isinstance(given, protocol):
+                raise ParameterError(f"{self.slot} ({self.method}) needs a {slot} stage that is a "
+                                     f"{protocol.__name__}, got {type(given).__name__}")
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         raise NotImplementedError
@@ -69,6 +112,44 @@ class Stage:
     def summary(self) -> dict[str, Any]:
         """Figures about the run so far, for run.log and manifest.yaml."""
         return {}
+
+
+class SessionWideStage(Stage):
+    """A stage whose output needs every frame's input: the runner first feeds it the whole session.
+
+    In the first pass the runner runs the stages before it over every batch and gives their outputs to
+    :meth:`accumulate`; in the main pass :meth:`process` emits the result.
+    """
+
+
+    def accumulate(self, inputs: Mapping[str, Batch]) -> None:
+        """First pass: take one batch of the inputs (bounded memory: keep statistics, not the frames)."""
+        raise NotImplementedError
+
+
+class OperatorStage(Stage):
+    """A stage that a composing stage calls per frame and iteration; the composing stage writes its results."""
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        return {}  # its work happens inside the stage that composes it
+
+
+class PoseOperator(OperatorStage):
+    """The palm-pose operator G(theta) of the two-step iteration (slot ``pose``)."""
+
+    def fit(self, problem: FitProblem, angles: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+            seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose (R (3, 3), T (3,)) for the joint angles (20,), from the current pose; never a higher e."""
+        raise NotImplementedError
+
+
+class IkOperator(OperatorStage):
+    """The inverse-kinematics operator L(R, T) of the two-step iteration (slot ``ik``)."""
+
+    def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
+              seeds: np.ndarray, seed: int) -> np.ndarray:
+        """Joint angles (20,) for the fixed pose, from ``angles`` (20,); ``seeds`` (S, 20) are other starts."""
+        raise NotImplementedError
 
 
 def check_params(stage: type[Stage], params: Mapping[str, Any]) -> dict[str, Any]:
@@ -95,14 +176,10 @@ def check_params(stage: type[Stage], params: Mapping[str, Any]) -> dict[str, Any
     return checked
 
 
-def _frame_header(batch: Batch) -> Batch:
+def frame_header(batch: Batch) -> Batch:
+    """The ``frame`` and ``timestamp_ns`` of a batch, the start of every output batch."""
     return {"frame": batch["frame"], "timestamp_ns": batch["timestamp_ns"]}
 
 
-class OperatorStage(Stage):
-    """A stage that ``solve`` calls per frame and iteration; the runner logs its results under its slot."""
-
-    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
-        return {}  # its work happens inside solve
 
 

@@ -42,8 +42,9 @@ class CsvExportStage(Stage):
     reads = (STATE.topic, DETECTIONS.topic)
     writes = ()
 
-    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
-        super().__init__(params, context)
+    def __init__(self, params: Mapping[str, Any], context: StageContext,
+                 operators: Mapping[str, Stage] | None = None) -> None:
+        super().__init__(params, context, operators)
         self._buffer = io.StringIO()
         self._writer = csv.writer(self._buffer, lineterminator="\n")
         self._writer.writerow(csv_header())

@@ -17,7 +17,7 @@ from mvcap.hand.model import (
     PALM_KEYPOINTS,
     HandModel,
 )
-from mvcap.pipeline.stages.base import ParameterError, Stage, StageContext
+from mvcap.pipeline.stages.base import ParameterError, SessionWideStage, Stage, StageContext
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
@@ -55,7 +55,39 @@ _HISTOGRAM_BIN_M = 1e-4  # 0.1 mm
 _HISTOGRAM_MAX_M = 0.3
 
 
-class MedianHandModelStage(Stage):
+class _HandModelStage(Stage):
+    """The ``hand_model`` slot: a :meth:`model` of the subject, emitted once at the first frame's time."""
+
+    slot = "hand_model"
+    reads = (POINTS3D.topic,)
+    writes = (HAND_MODEL,)
+
+    def __init__(self, params: Mapping[str, Any], context: StageContext,
+                 operators: Mapping[str, Stage] | None = None) -> None:
+        super().__init__(params, context, operators)
+        if self.params["side"] not in ("right", "left"):
+            raise ParameterError(f"hand_model.side must be 'right' or 'left', got {self.params['side']!r}")
+        self._emitted = False
+
+    def model(self) -> tuple[HandModel, np.ndarray]:
+        """The subject's model and the number of frames each segment (5, 3) was measured in."""
+        raise NotImplementedError
+
+    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
+        """Main pass: the model, once, at the first frame's time (nothing for later batches)."""
+        if self._emitted:
+            return {}
+        self._emitted = True
+        model, counts = self.model()
+        self.context.hand = model
+        batch = inputs[POINTS3D.topic]
+        log.info("hand model (%s): palm scale %.3f, segments (mm) %s", self.method,
+                 model.palm[3, 0] / HandModel().palm[3, 0], np.round(model.segments * 1e3, 1).tolist())
+        return {HAND_MODEL.topic: hand_model_batch(model, counts, int(batch["frame"][0]),
+                                                   int(batch["timestamp_ns"][0]))}
+
+
+class MedianHandModelStage(_HandModelStage, SessionWideStage):
     """Subject hand model: the median of each triangulated segment length over the whole session.
 
     Lengths are accumulated in 0.1 mm histograms (bounded memory for any session length); the median of
@@ -63,20 +95,15 @@ class MedianHandModelStage(Stage):
     fewer than ``min_samples`` frames keeps the generic length scaled like the palm.
     """
 
-    slot, method = "hand_model", "median"
+    method = "median"
     defaults: ClassVar[dict[str, Any]] = {"side": "right", "min_samples": 10, "couple_dip": True}
-    reads = (POINTS3D.topic,)
-    writes = (HAND_MODEL,)
-    session_wide = True
 
-    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
-        super().__init__(params, context)
-        if self.params["side"] not in ("right", "left"):
-            raise ParameterError(f"hand_model.side must be 'right' or 'left', got {self.params['side']!r}")
+    def __init__(self, params: Mapping[str, Any], context: StageContext,
+                 operators: Mapping[str, Stage] | None = None) -> None:
+        super().__init__(params, context, operators)
         n_bins = round(_HISTOGRAM_MAX_M / _HISTOGRAM_BIN_M)
         self._segments = np.zeros((5, 3, n_bins), dtype=np.int64)
         self._palm = np.zeros((5, n_bins), dtype=np.int64)  # wrist -> thumb_cmc, index..pinky MCP
-        self._emitted = False
 
     def accumulate(self, inputs: Mapping[str, Batch]) -> None:
         """First pass: add one batch of triangulated frames to the length histograms."""
@@ -101,19 +128,6 @@ class MedianHandModelStage(Stage):
         segments = np.where(counts >= self.params["min_samples"], segment_lengths, generic.segments * scale)
         return generic.replace(palm=generic.palm * scale, segments=segments), counts
 
-    def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
-        """Main pass: the model, once, at the first frame's time (nothing for later batches)."""
-        if self._emitted:
-            return {}
-        self._emitted = True
-        model, counts = self.model()
-        self.context.hand = model
-        batch = inputs[POINTS3D.topic]
-        log.info("hand model (%s): palm scale %.3f, segments (mm) %s", self.method,
-                 model.palm[3, 0] / HandModel().palm[3, 0], np.round(model.segments * 1e3, 1).tolist())
-        return {HAND_MODEL.topic: hand_model_batch(model, counts, int(batch["frame"][0]),
-                                                   int(batch["timestamp_ns"][0]))}
-
 
 def _histogram_medians(histograms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     counts = histograms.sum(axis=-1)
@@ -122,12 +136,11 @@ def _histogram_medians(histograms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (median_bin + 0.5) * _HISTOGRAM_BIN_M, counts
 
 
-class DefaultHandModelStage(MedianHandModelStage):
+class DefaultHandModelStage(_HandModelStage):
     """The generic adult model, scaled by ``scale`` (no measurement)."""
 
     method = "default"
     defaults: ClassVar[dict[str, Any]] = {"side": "right", "scale": 1.0, "couple_dip": True}
-    session_wide = False
 
     def model(self) -> tuple[HandModel, np.ndarray]:
         generic = HandModel.default(side=self.params["side"], scale=self.params["scale"])

@@ -12,7 +12,7 @@ from mvcap.hand.model import (
     N_JOINTS,
 )
 from mvcap.hand.objective import FitProblem
-from mvcap.pipeline.stages.base import OperatorStage
+from mvcap.pipeline.stages.base import IkOperator
 from mvcap.pipeline.stages.hand_model import HAND_MODEL
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Field, TopicSpec
@@ -34,7 +34,7 @@ JOINTS = TopicSpec(
 )
 
 
-class LmIkStage(OperatorStage):
+class LmIkStage(IkOperator):
     """L(R, T), gradient baseline: bounded Levenberg-Marquardt-style least squares from the current angles.
 
     With the robust e it fits the keypoints within the truncation radius at the start (which never increases e).
@@ -47,7 +47,6 @@ class LmIkStage(OperatorStage):
 
     def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
               seeds: np.ndarray, seed: int) -> np.ndarray:
-        """Joint angles (20,) for the fixed pose, from ``angles`` (20,); ``seeds`` (S, 20) are other starts."""
         return self._polish(problem, rotation, translation, angles)
 
     def _polish(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray

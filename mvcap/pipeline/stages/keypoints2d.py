@@ -10,7 +10,7 @@ import numpy as np
 
 from mvcap.errors import MvcapError
 from mvcap.geometry.triangulation import extrinsic_matrices, triangulate_dlt
-from mvcap.pipeline.stages.base import SESSION, ParameterError, Stage, StageContext, _frame_header
+from mvcap.pipeline.stages.base import SESSION, ParameterError, Stage, StageContext, frame_header
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
 __all__ = [
@@ -46,7 +46,7 @@ class RecordedKeypointsStage(Stage):
             low = scores < self.params["min_score"]
             points[low] = np.nan
             scores[low] = np.nan
-        return {DETECTIONS.topic: _frame_header(frames) | {"points": points, "scores": scores}}
+        return {DETECTIONS.topic: frame_header(frames) | {"points": points, "scores": scores}}
 
 
 class MediapipeKeypointsStage(Stage):
@@ -70,8 +70,9 @@ class MediapipeKeypointsStage(Stage):
     writes = (DETECTIONS,)
     reads_images = True
 
-    def __init__(self, params: Mapping[str, Any], context: StageContext) -> None:
-        super().__init__(params, context)
+    def __init__(self, params: Mapping[str, Any], context: StageContext,
+                 operators: Mapping[str, Stage] | None = None) -> None:
+        super().__init__(params, context, operators)
         if self.params["hand"] not in ("right", "left"):
             raise ParameterError(f"keypoints2d (mediapipe): hand must be right or left, got {self.params['hand']!r}")
         self._detectors: list[Any] | None = None
@@ -95,7 +96,7 @@ class MediapipeKeypointsStage(Stage):
                 record = self._detect(frames["images"][i], frames["camera_times_ns"][i])
                 self._remember(frame, record)
             points[i], scores[i] = record[..., :2], record[..., 2]
-        return {DETECTIONS.topic: _frame_header(frames) | {"points": points, "scores": scores}}
+        return {DETECTIONS.topic: frame_header(frames) | {"points": points, "scores": scores}}
 
     def _recall(self, frame: int) -> np.ndarray | None:
         if frame >= len(self._done) or not self._done[frame]:

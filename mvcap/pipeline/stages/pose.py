@@ -9,7 +9,7 @@ import numpy as np
 from mvcap.geometry.pose import lms_rigid
 from mvcap.geometry.rigid import fit_rigid
 from mvcap.hand.objective import FitProblem
-from mvcap.pipeline.stages.base import OperatorStage
+from mvcap.pipeline.stages.base import PoseOperator
 from mvcap.pipeline.stages.hand_model import HAND_MODEL
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Field, TopicSpec
@@ -32,7 +32,7 @@ PALM_POSE = TopicSpec(
 )
 
 
-class LsPoseStage(OperatorStage):
+class LsPoseStage(PoseOperator):
     """G(theta), least squares: closed-form rigid fit of the model keypoints FK(theta) to the observed.
 
     With the robust (truncated) e, G refits on the keypoints within the truncation radius of the current pose,
@@ -48,7 +48,6 @@ class LsPoseStage(OperatorStage):
 
     def fit(self, problem: FitProblem, angles: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
             seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """The pose (R (3, 3), T (3,)) for the angles (20,), starting from the current pose."""
         keypoints = problem.keypoints(angles)
         best = self._refit(problem, keypoints, rotation, translation)
         if problem.radius is not None and not np.array_equal(problem.inliers(rotation, translation, keypoints),

@@ -26,10 +26,10 @@ from mvcap.hand.model import (
     forward_kinematics,
 )
 from mvcap.hand.objective import FitProblem, unobserved_joints
-from mvcap.pipeline.stages.base import Stage, StageContext, _frame_header
+from mvcap.pipeline.stages.base import IkOperator, PoseOperator, Stage, StageContext, frame_header
 from mvcap.pipeline.stages.hand_model import HAND_MODEL, hand_model_from_batch
-from mvcap.pipeline.stages.ik import JOINTS, LmIkStage
-from mvcap.pipeline.stages.pose import PALM_POSE, LsPoseStage
+from mvcap.pipeline.stages.ik import JOINTS
+from mvcap.pipeline.stages.pose import PALM_POSE
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
@@ -38,6 +38,7 @@ __all__ = [
     "STATE",
     "AlternatingSolveStage",
     "FrameSolution",
+    "UnsolvedFrame",
 ]
 
 log = logging.getLogger("mvcap.pipeline.stages.solve")
@@ -83,6 +84,19 @@ class FrameSolution:
     converged: bool
 
 
+@dataclass(frozen=True)
+class UnsolvedFrame:
+    """A frame the iteration could not solve, with the reason; falsy, so ``if not result`` tests for it.
+
+    (As scikit-image's ``FailedEstimation``: the failure is a value that says why, not NaN to diagnose again.)
+    """
+
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
 class AlternatingSolveStage(Stage):
     """The two-step iteration per frame: R, T = G(theta); theta = L(R, T); until e stops decreasing.
 
@@ -102,10 +116,13 @@ class AlternatingSolveStage(Stage):
     }
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (STATE, ITERATIONS, PALM_POSE, JOINTS)
+    operators: ClassVar[dict[str, type[Stage]]] = {"pose": PoseOperator, "ik": IkOperator}
 
-    def __init__(self, params: Mapping[str, Any], context: StageContext, pose: LsPoseStage, ik: LmIkStage) -> None:
-        super().__init__(params, context)
-        self.pose, self.ik = pose, ik
+    def __init__(self, params: Mapping[str, Any], context: StageContext,
+                 operators: Mapping[str, Stage] | None = None) -> None:
+        super().__init__(params, context, operators)
+        self.pose: PoseOperator = self.operators["pose"]  # type: ignore[assignment]  # checked by Stage
+        self.ik: IkOperator = self.operators["ik"]  # type: ignore[assignment]
         self._history: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # solutions of t-2, t-1
         self._counts = {"frames": 0, "unsolved": 0, "converged": 0, "iterations": 0, "partial": 0}
 
@@ -123,25 +140,26 @@ class AlternatingSolveStage(Stage):
             model = hand_model_from_batch(inputs[HAND_MODEL.topic])
             self.context.hand = model
         n = len(points["frame"])
-        state = _frame_header(points) | {
+        state = frame_header(points) | {
             "solved": np.zeros(n, bool), "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
             "angles": np.full((n, N_JOINTS), np.nan), "keypoints": np.full((n, 21, 3), np.nan),
             "error": np.full(n, np.nan), "n_inliers": np.zeros(n, np.int64), "partial": np.zeros(n, bool),
         }
         width = 2 * self.params["max_iterations"] + 2
-        iterations = _frame_header(points) | {
+        iterations = frame_header(points) | {
             "errors": np.full((n, width), np.nan), "iterations": np.zeros(n, np.int64), "converged": np.zeros(n, bool),
         }
-        pose = _frame_header(points) | {
+        pose = frame_header(points) | {
             "rotation": np.full((n, 4), np.nan), "translation": np.full((n, 3), np.nan),
             "inliers": np.zeros((n, 21), bool), "residual_mm": np.full((n, 21), np.nan),
         }
-        joints = _frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan),
+        joints = frame_header(points) | {"angles": np.full((n, N_JOINTS), np.nan),
                                           "unobserved": np.zeros((n, N_JOINTS), bool)}
         for i in range(n):
-            result = self._solve_frame(model, points["points"][i], int(points["frame"][i]))
+            result = self.solve_frame(model, points["points"][i], int(points["frame"][i]))
             self._counts["frames"] += 1
-            if result is None:
+            if not result:
+                log.warning("frame %d not solved: %s", int(points["frame"][i]), result.reason)
                 self._counts["unsolved"] += 1
                 continue
             self._counts["converged"] += int(result.converged)
@@ -176,15 +194,24 @@ class AlternatingSolveStage(Stage):
                              prior_mean, prior_weights)
         return problem, unobserved
 
-    def _solve_frame(self, model: HandModel, observed: np.ndarray, frame: int) -> FrameSolution | None:
+    def solve_frame(self, model: HandModel, observed: np.ndarray, frame: int) -> FrameSolution | UnsolvedFrame:
+        """One frame's two-step iteration, tracking from the frames solved before it.
+
+        Parameters
+        ----------
+        model : HandModel
+        observed : array, shape (21, 3)
+            Triangulated keypoints, world metres, NaN where not triangulated.
+        frame : int
+            The frame number (with the run's seed, it seeds the frame's random steps).
+        """
         problem, unobserved = self._problem(model, observed)
         palm_weights = problem.weights[PALM_KEYPOINTS]
         if np.count_nonzero(palm_weights) < self.params["min_palm_points"]:
-            log.warning("frame %d not solved: %d of 6 palm keypoints triangulated (need %d)", frame,
-                        int(np.count_nonzero(palm_weights)), self.params["min_palm_points"])
             if self.params["restart_after_unsolved"]:
                 self._history.clear()
-            return None
+            return UnsolvedFrame(f"{np.count_nonzero(palm_weights)} of 6 palm keypoints triangulated "
+                                 f"(need {self.params['min_palm_points']})")
         # One seed per step, from the run's seed and the frame number: replaying one frame reproduces it.
         steps = 2 * self.params["max_iterations"] + 1
         step_seeds = np.random.SeedSequence([self.context.seed, frame]).generate_state(2 * steps)
@@ -205,8 +232,7 @@ class AlternatingSolveStage(Stage):
                 if result is None or fresh.errors[-1] < result.errors[-1]:
                     result = fresh
         if result is None:
-            log.warning("frame %d not solved: palm keypoints are degenerate (collinear)", frame)
-            return None
+            return UnsolvedFrame("palm keypoints are degenerate (collinear)")
         self._history = [*self._history[-1:], (result.rotation, result.translation, result.angles)]
         result.unobserved = unobserved & (problem.prior_weights is not None)
         return result

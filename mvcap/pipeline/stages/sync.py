@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from mvcap.pipeline.stages.base import SESSION, Stage, _frame_header
+from mvcap.pipeline.stages.base import SESSION, Stage, frame_header
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
 __all__ = [
@@ -39,7 +39,7 @@ class SyncStage(Stage):
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         frames = inputs[SESSION]
-        return {SYNC_FRAMES.topic: _frame_header(frames) | {
+        return {SYNC_FRAMES.topic: frame_header(frames) | {
             "present": frames["present"],
             "camera_times_ns": frames["camera_times_ns"],
             "source_frames": frames["source_frames"],

@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mvcap.geometry.triangulation import extrinsic_matrices, reprojection_errors, triangulate_dlt
-from mvcap.pipeline.stages.base import Stage, _frame_header
+from mvcap.pipeline.stages.base import Stage, frame_header
 from mvcap.pipeline.stages.keypoints2d import DETECTIONS
 from mvcap.pipeline.stages.undistort import NORMALIZED
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
@@ -69,7 +69,7 @@ class DltTriangulateStage(_TriangulateStage):
         points[n_views < max(2, self.params["min_views"])] = np.nan
         errors = reprojection_errors(rig, points, np.swapaxes(pixels, 1, 2))
         self._count(points)
-        return {POINTS3D.topic: _frame_header(inputs[NORMALIZED.topic]) | {
+        return {POINTS3D.topic: frame_header(inputs[NORMALIZED.topic]) | {
             "points": points,
             "n_views": np.where(np.isfinite(points[..., 0]), n_views, 0),
             "reprojection_error_px": errors,
@@ -102,7 +102,7 @@ class RobustTriangulateStage(_TriangulateStage):
             max_pairs=self.params["max_pairs"], refine=self.params["refine"], seed=self.context.seed,
         )
         self._count(result.points)
-        return {POINTS3D.topic: _frame_header(detections) | {
+        return {POINTS3D.topic: frame_header(detections) | {
             "points": result.points,
             "n_views": result.n_views,
             "reprojection_error_px": result.reprojection_error_px,

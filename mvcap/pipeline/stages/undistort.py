@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from mvcap.pipeline.stages.base import Stage, _frame_header
+from mvcap.pipeline.stages.base import Stage, frame_header
 from mvcap.pipeline.stages.keypoints2d import DETECTIONS
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
@@ -36,6 +36,6 @@ class UndistortStage(Stage):
         normalized = np.stack(
             [camera.undistort_points(pixels[:, c]) for c, camera in enumerate(self.context.rig.cameras)], axis=1
         )
-        return {NORMALIZED.topic: _frame_header(detections) | {"points": normalized}}
+        return {NORMALIZED.topic: frame_header(detections) | {"points": normalized}}
 
 
