@@ -220,7 +220,7 @@ def _add_info(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_info(args: argparse.Namespace) -> int:
-    from mvcap.formats.session import format_info, session_info
+    from mvcap.formats.session_summary import format_info, session_info
 
     info = session_info(args.session, calib=_load_calib(args.calib))
     print(json.dumps(info.to_dict(), indent=2) if args.json else format_info(info))

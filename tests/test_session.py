@@ -20,13 +20,12 @@ from mvcap.formats.session import (
     Session,
     SessionError,
     SessionWriter,
-    format_info,
     group_frames,
     iter_groups,
     matrix_from_quaternion_xyzw,
     quaternion_xyzw_from_matrix,
-    session_info,
 )
+from mvcap.formats.session_summary import format_info, session_info
 from mvcap.geometry.camera import Camera, Rig
 from mvcap.hand.model import JOINT_LIMITS, KEYPOINT_NAMES
 

@@ -11,231 +11,89 @@ A session is an MCAP file (see ``docs/session-format.md`` for the full specifica
 
 Cameras need not be synchronised: :func:`iter_groups` groups per-camera keypoint messages into
 multi-view frames by capture time (the message log time), streaming, with bounded memory.
+
+This module reads sessions (:class:`Session`, its frame records) and groups frames; the topic and
+schema names live in :mod:`mvcap.formats.session_schema` and the writer in
+:mod:`mvcap.formats.session_writer`, both re-exported here; ``mvcap info``'s summary is
+:mod:`mvcap.formats.session_summary`.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import re
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from google.protobuf.timestamp_pb2 import Timestamp
 
 from mvcap.errors import MvcapError
-from mvcap.formats.foxglove import WORLD_FRAME, camera_calibration, rig_transforms
-from mvcap.formats.mcap_io import ChannelInfo, DecodedMessage, McapFormatError, McapReader, McapWriter, nan_to_none
+from mvcap.formats.foxglove import WORLD_FRAME
+from mvcap.formats.mcap_io import ChannelInfo, DecodedMessage, McapFormatError, McapReader
+from mvcap.formats.session_schema import (
+    _CAMERA_TOPIC,
+    _RESERVED_NAMES,
+    CALIBRATION_SCHEMA,
+    DETECTION_TRUTH_SCHEMA,
+    FORMAT,
+    HAND_STATE_SCHEMA,
+    IMAGE_SCHEMA,
+    JSON_SCHEMAS,
+    KEYPOINTS2D_SCHEMA,
+    KEYPOINTS3D_SCHEMA,
+    METADATA_NAME,
+    RMS_METADATA_KEY,
+    TF_SCHEMA,
+    TF_TOPIC,
+    TRUTH_HAND_STATE_TOPIC,
+    TRUTH_KEYPOINTS3D_TOPIC,
+    calibration_topic,
+    detection_truth_topic,
+    image_topic,
+    keypoints_topic,
+)
+from mvcap.formats.session_writer import SessionWriter
 from mvcap.geometry.camera import CalibrationError, Camera, Rig
 from mvcap.geometry.rotations import matrix_from_quaternion_xyzw, quaternion_xyzw_from_matrix
-from mvcap.hand.model import JOINT_NAMES, KEYPOINT_NAMES, N_JOINTS, N_KEYPOINTS
+from mvcap.hand.model import JOINT_NAMES, N_JOINTS, N_KEYPOINTS
 
 __all__ = [
     "CALIBRATION_SCHEMA",
     "DETECTION_TRUTH_SCHEMA",
+    "FORMAT",
     "HAND_STATE_SCHEMA",
     "IMAGE_SCHEMA",
+    "JSON_SCHEMAS",
     "KEYPOINTS2D_SCHEMA",
     "KEYPOINTS3D_SCHEMA",
     "METADATA_NAME",
+    "RMS_METADATA_KEY",
     "TF_SCHEMA",
     "TF_TOPIC",
     "TRUTH_HAND_STATE_TOPIC",
     "TRUTH_KEYPOINTS3D_TOPIC",
     "WORLD_FRAME",
-    "CameraSummary",
     "DetectionTruth",
     "MultiViewFrame",
     "Session",
     "SessionError",
-    "SessionInfo",
     "SessionWriter",
     "TruthFrame",
     "calibration_topic",
     "detection_truth_topic",
-    "format_info",
     "group_frames",
     "image_topic",
     "iter_groups",
     "keypoints_topic",
     "matrix_from_quaternion_xyzw",
     "quaternion_xyzw_from_matrix",
-    "session_info",
 ]
 
 log = logging.getLogger("mvcap.formats.session")
 T = TypeVar("T")
-
-# --------------------------------------------------------------------------------------------------
-# Names
-
-TF_TOPIC = "/tf"
-TRUTH_KEYPOINTS3D_TOPIC = "/truth/keypoints3d"
-TRUTH_HAND_STATE_TOPIC = "/truth/hand_state"
-METADATA_NAME = "mvcap.session"
-#: Version of this format, stored in the ``mvcap.formats.session`` metadata as ``format``.
-FORMAT = "mvcap.session/1"
-
-CALIBRATION_SCHEMA = "foxglove.CameraCalibration"
-TF_SCHEMA = "foxglove.FrameTransforms"
-IMAGE_SCHEMA = "foxglove.CompressedImage"
-KEYPOINTS2D_SCHEMA = "mvcap.Keypoints2D"
-KEYPOINTS3D_SCHEMA = "mvcap.Keypoints3D"
-HAND_STATE_SCHEMA = "mvcap.HandState"
-DETECTION_TRUTH_SCHEMA = "mvcap.DetectionTruth"
-#: Channel metadata key of ``/<cam>/calibration`` holding the calibration's reprojection RMS (pixels).
-RMS_METADATA_KEY = "mvcap.rms_px"
-
-_CAMERA_SUFFIXES = ("keypoints2d", "image", "calibration")
-_CAMERA_TOPIC = re.compile(r"^/([^/]+)/(keypoints2d|image|calibration)$")
-_CAMERA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-_RESERVED_NAMES = {"truth", "tf"}
-_IMAGE_FORMATS = ("jpeg", "png")
-
-
-def calibration_topic(camera: str) -> str:
-    return f"/{camera}/calibration"
-
-
-def image_topic(camera: str) -> str:
-    return f"/{camera}/image"
-
-
-def keypoints_topic(camera: str) -> str:
-    return f"/{camera}/keypoints2d"
-
-
-def detection_truth_topic(camera: str) -> str:
-    return f"/truth/{camera}/keypoints2d"
-
-
-def _check_camera_name(name: str) -> str:
-    if not isinstance(name, str) or not _CAMERA_NAME.match(name) or name in _RESERVED_NAMES:
-        raise ValueError(
-            f"camera name {name!r} cannot be a topic segment: use letters, digits, '_', '.', '-' "
-            "(not 'truth' or 'tf')"
-        )
-    return name
-
-
-# --------------------------------------------------------------------------------------------------
-# JSON schemas (each titled with its schema name, as Foxglove shows the title)
-
-_NULLABLE_POINT2 = {"type": ["array", "null"], "items": {"type": "number"}, "minItems": 2, "maxItems": 2}
-_KEYPOINT_LIST = f"{N_KEYPOINTS} entries in MediaPipe order: {', '.join(KEYPOINT_NAMES)}"
-
-
-def _points_schema(item: dict, what: str) -> dict:
-    return {
-        "type": "array",
-        "minItems": N_KEYPOINTS,
-        "maxItems": N_KEYPOINTS,
-        "items": item,
-        "description": f"{what}; {_KEYPOINT_LIST}",
-    }
-
-
-_FRAME_PROPERTY = {"type": "integer", "minimum": 0, "description": "frame number (per camera for detections)"}
-_CAMERA_PROPERTY = {"type": "string", "description": "camera name (the <cam> of the topic)"}
-
-JSON_SCHEMAS: dict[str, dict] = {
-    KEYPOINTS2D_SCHEMA: {
-        "title": KEYPOINTS2D_SCHEMA,
-        "description": "2D hand keypoints detected in one camera image; log time = capture time",
-        "type": "object",
-        "properties": {
-            "frame": _FRAME_PROPERTY,
-            "camera": _CAMERA_PROPERTY,
-            "points": _points_schema(
-                _NULLABLE_POINT2, "[u, v] pixels of the distorted image, null if not detected"
-            ),
-            "scores": _points_schema(
-                {"type": ["number", "null"]}, "detector confidence, null if not detected"
-            ),
-        },
-        "required": ["frame", "camera", "points", "scores"],
-    },
-    KEYPOINTS3D_SCHEMA: {
-        "title": KEYPOINTS3D_SCHEMA,
-        "description": "True 3D hand keypoints of a simulated session",
-        "type": "object",
-        "properties": {
-            "frame": _FRAME_PROPERTY,
-            "points": _points_schema(
-                {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
-                "[x, y, z] world metres",
-            ),
-        },
-        "required": ["frame", "points"],
-    },
-    HAND_STATE_SCHEMA: {
-        "title": HAND_STATE_SCHEMA,
-        "description": "True hand state of a simulated session: palm pose and joint angles",
-        "type": "object",
-        "properties": {
-            "frame": _FRAME_PROPERTY,
-            "palm": {
-                "type": "object",
-                "description": "palm-to-world pose: x_world = R x_palm + T",
-                "properties": {
-                    "rotation": {
-                        "type": "array",
-                        "items": {"type": "number"},
-                        "minItems": 4,
-                        "maxItems": 4,
-                        "description": "unit quaternion [qx, qy, qz, qw] of R, qw >= 0",
-                    },
-                    "translation": {
-                        "type": "array",
-                        "items": {"type": "number"},
-                        "minItems": 3,
-                        "maxItems": 3,
-                        "description": "T, world metres",
-                    },
-                },
-                "required": ["rotation", "translation"],
-            },
-            "joints": {
-                "type": "object",
-                "description": "joint angles in radians",
-                "properties": {name: {"type": "number"} for name in JOINT_NAMES},
-                "required": list(JOINT_NAMES),
-            },
-        },
-        "required": ["frame", "palm", "joints"],
-    },
-    DETECTION_TRUTH_SCHEMA: {
-        "title": DETECTION_TRUTH_SCHEMA,
-        "description": "What the simulated detections on /<cam>/keypoints2d should have been",
-        "type": "object",
-        "properties": {
-            "frame": _FRAME_PROPERTY,
-            "camera": _CAMERA_PROPERTY,
-            "points": _points_schema(_NULLABLE_POINT2, "noise-free [u, v] pixels, null if behind the camera"),
-            "outlier": _points_schema({"type": "boolean"}, "the detection is a simulated gross outlier"),
-            "occluded": _points_schema({"type": "boolean"}, "the keypoint is hidden in this view"),
-        },
-        "required": ["frame", "camera", "points", "outlier", "occluded"],
-    },
-}
-
-
-# --------------------------------------------------------------------------------------------------
-# Rotations
-
-
-
-
-
-
-def _timestamp(time_ns: int) -> Timestamp:
-    return Timestamp(seconds=time_ns // 1_000_000_000, nanos=time_ns % 1_000_000_000)
-
 
 # --------------------------------------------------------------------------------------------------
 # Records
@@ -338,223 +196,6 @@ class DetectionTruth:
     points: np.ndarray
     outlier: np.ndarray
     occluded: np.ndarray
-
-
-# --------------------------------------------------------------------------------------------------
-# Writing
-
-
-def _array(value: np.ndarray, shape: tuple[int, ...], what: str, dtype: Any = np.float64) -> np.ndarray:
-    array = np.asarray(value, dtype=dtype)
-    if array.shape != shape:
-        raise ValueError(f"{what} must have shape {shape}, got {array.shape}")
-    if array.dtype.kind == "f" and np.isinf(array).any():
-        raise ValueError(f"{what} contains infinite values")
-    return array
-
-
-def _frame(frame: int) -> int:
-    if isinstance(frame, bool) or not isinstance(frame, int | np.integer) or frame < 0:
-        raise ValueError(f"frame must be a non-negative integer, got {frame!r}")
-    return int(frame)
-
-
-def _nullable_rows(points: np.ndarray) -> list[list[float] | None]:
-    """Rows of an (N, D) array as lists, None for rows with any NaN."""
-    rows: list[Any] = nan_to_none(points)
-    missing = np.isnan(points).any(axis=1)
-    return [None if gone else row for row, gone in zip(rows, missing.tolist(), strict=True)]
-
-
-class SessionWriter:
-    """Write a session MCAP atomically (the file appears only when closed without an exception).
-
-    Parameters
-    ----------
-    path : path
-        Output ``.mcap``.
-    metadata : dict of str to str, optional
-        Stored as the ``mvcap.formats.session`` metadata record, with ``format`` set to this format's version.
-    compression : {"zstd", "lz4", "none"}
-
-    Notes
-    -----
-    Write messages in (roughly) increasing capture time: readers hold all chunks whose time
-    ranges overlap in memory while merging them. Camera names must be usable as topic segments.
-    """
-
-    def __init__(
-        self, path: str | Path, *, metadata: dict[str, str] | None = None, compression: str = "zstd"
-    ) -> None:
-        self._writer = McapWriter(path, compression=compression)
-        self.path = self._writer.path
-        try:
-            extra = {key: value for key, value in (metadata or {}).items() if key != "format"}
-            self._writer.add_metadata(METADATA_NAME, {"format": FORMAT, **extra})
-        except BaseException:
-            self._writer.abort()
-            raise
-
-    def __enter__(self) -> SessionWriter:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
-        self._writer.__exit__(exc_type, exc, tb)
-
-    @property
-    def closed(self) -> bool:
-        return self._writer.closed
-
-    @property
-    def mcap(self) -> McapWriter:
-        """The underlying writer, for extra topics."""
-        return self._writer
-
-    def close(self) -> None:
-        """Finish the file and move it into place (valid with whatever was written so far)."""
-        self._writer.close()
-
-    def abort(self) -> None:
-        """Discard the file."""
-        self._writer.abort()
-
-    def write_rig(self, rig: Rig, log_time_ns: int = 0) -> None:
-        """Write each camera's ``/<cam>/calibration`` and one ``/tf`` message with every camera's pose.
-
-        Parameters
-        ----------
-        rig : Rig
-            Its camera order is the session's camera order.
-        log_time_ns : int
-            Log time of these messages: the first frame's capture time, or 0.
-        """
-        for camera in rig.cameras:
-            _check_camera_name(camera.name)
-            metadata = {} if camera.rms_px is None else {RMS_METADATA_KEY: repr(float(camera.rms_px))}
-            self._writer.write_protobuf(
-                calibration_topic(camera.name),
-                camera_calibration(camera, log_time_ns),
-                log_time_ns,
-                channel_metadata=metadata,
-            )
-        self._writer.write_protobuf(TF_TOPIC, rig_transforms(rig, log_time_ns), log_time_ns)
-
-    def _write_json(self, topic: str, schema_name: str, obj: dict, log_time_ns: int) -> None:
-        self._writer.write_json(topic, schema_name, JSON_SCHEMAS[schema_name], obj, log_time_ns)
-
-    def write_keypoints2d(
-        self, camera: str, frame: int, log_time_ns: int, points: np.ndarray, scores: np.ndarray
-    ) -> None:
-        """Write one camera's detections.
-
-        Parameters
-        ----------
-        camera : str
-        frame : int
-            The camera's frame number.
-        log_time_ns : int
-            Capture time of the image.
-        points : array, shape (21, 2)
-            Pixels of the distorted image; a row with NaN is written as null (not detected).
-        scores : array, shape (21,)
-            NaN is written as null.
-        """
-        points = _array(points, (N_KEYPOINTS, 2), "points")
-        scores = _array(scores, (N_KEYPOINTS,), "scores")
-        obj = {
-            "frame": _frame(frame),
-            "camera": _check_camera_name(camera),
-            "points": _nullable_rows(points),
-            "scores": nan_to_none(scores),
-        }
-        self._write_json(keypoints_topic(camera), KEYPOINTS2D_SCHEMA, obj, log_time_ns)
-
-    def write_image(self, camera: str, log_time_ns: int, data: bytes, format: str = "jpeg") -> None:
-        """Write one encoded image (``format`` "jpeg" or "png") on ``/<cam>/image``."""
-        if format not in _IMAGE_FORMATS:
-            raise ValueError(f"image format must be one of {', '.join(_IMAGE_FORMATS)}, got {format!r}")
-        message = CompressedImage(
-            timestamp=_timestamp(int(log_time_ns)),
-            frame_id=_check_camera_name(camera),
-            data=bytes(data),
-            format=format,
-        )
-        self._writer.write_protobuf(image_topic(camera), message, log_time_ns)
-
-    def write_truth(
-        self,
-        frame: int,
-        log_time_ns: int,
-        keypoints3d: np.ndarray,
-        palm_rotation: np.ndarray,
-        palm_translation: np.ndarray,
-        joints: np.ndarray,
-    ) -> None:
-        """Write the ground truth of one frame on ``/truth/keypoints3d`` and ``/truth/hand_state``.
-
-        Parameters
-        ----------
-        frame : int
-        log_time_ns : int
-        keypoints3d : array, shape (21, 3)
-            World metres.
-        palm_rotation : array, shape (3, 3)
-            Palm-to-world rotation.
-        palm_translation : array, shape (3,)
-            Palm-to-world translation, metres.
-        joints : array, shape (20,)
-            Radians, in the order of :data:`mvcap.hand.JOINT_NAMES`.
-        """
-        keypoints3d = _array(keypoints3d, (N_KEYPOINTS, 3), "keypoints3d")
-        rotation = _array(palm_rotation, (3, 3), "palm_rotation")
-        translation = _array(palm_translation, (3,), "palm_translation")
-        joints = _array(joints, (N_JOINTS,), "joints")
-        if not (np.isfinite(rotation).all() and np.isfinite(translation).all() and np.isfinite(joints).all()):
-            raise ValueError("palm pose and joint angles must be finite")
-        self._write_json(
-            TRUTH_KEYPOINTS3D_TOPIC,
-            KEYPOINTS3D_SCHEMA,
-            {"frame": _frame(frame), "points": nan_to_none(keypoints3d)},
-            log_time_ns,
-        )
-        state = {
-            "frame": _frame(frame),
-            "palm": {
-                "rotation": quaternion_xyzw_from_matrix(rotation).tolist(),
-                "translation": translation.tolist(),
-            },
-            "joints": dict(zip(JOINT_NAMES, joints.tolist(), strict=True)),
-        }
-        self._write_json(TRUTH_HAND_STATE_TOPIC, HAND_STATE_SCHEMA, state, log_time_ns)
-
-    def write_detection_truth(
-        self,
-        camera: str,
-        frame: int,
-        log_time_ns: int,
-        points: np.ndarray,
-        outlier: np.ndarray,
-        occluded: np.ndarray,
-    ) -> None:
-        """Write what one simulated detection message should have been on ``/truth/<cam>/keypoints2d``.
-
-        Parameters
-        ----------
-        points : array, shape (21, 2)
-            Noise-free projections (pixels); NaN rows (behind the camera) are written as null.
-        outlier, occluded : array of bool, shape (21,)
-        """
-        points = _array(points, (N_KEYPOINTS, 2), "points")
-        outlier = _array(outlier, (N_KEYPOINTS,), "outlier", dtype=bool)
-        occluded = _array(occluded, (N_KEYPOINTS,), "occluded", dtype=bool)
-        obj = {
-            "frame": _frame(frame),
-            "camera": _check_camera_name(camera),
-            "points": _nullable_rows(points),
-            "outlier": outlier.tolist(),
-            "occluded": occluded.tolist(),
-        }
-        self._write_json(detection_truth_topic(camera), DETECTION_TRUTH_SCHEMA, obj, log_time_ns)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1098,233 +739,3 @@ class Session:
             yield time, bytes(message.data), message.format
 
 
-# --------------------------------------------------------------------------------------------------
-# mvcap info
-
-
-@dataclass(frozen=True, eq=False)
-class CameraSummary:
-    """Per-camera part of :class:`SessionInfo`.
-
-    Attributes
-    ----------
-    coverage : array, shape (21,)
-        Fraction of the session's multi-view frames in which each keypoint is detected in this camera.
-    """
-
-    name: str
-    image_size: tuple[int, int] | None
-    calibrated: bool
-    rms_px: float | None
-    keypoint_messages: int
-    image_messages: int
-    frames_present: int
-    coverage: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class SessionInfo:
-    """What ``mvcap info`` reports about a session.
-
-    ``duration_s`` is the time the frames cover: last minus first frame timestamp plus one frame
-    period. ``calibration`` is "session", "override" (``--calib``) or None.
-    """
-
-    path: Path
-    size_bytes: int
-    library: str
-    cameras: tuple[CameraSummary, ...]
-    calibration: str | None
-    frame_count: int
-    incomplete_frames: int
-    first_frame_ns: int | None
-    last_frame_ns: int | None
-    frame_period_ns: int | None
-    duration_s: float
-    rate_fps: float | None
-    topics: tuple[ChannelInfo, ...]
-    has_truth: bool
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    frame_source: str = "keypoints"  # "images" for a session of images only (2D keypoints still to detect)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready types (``mvcap info --json``); coverage maps keypoint names to fractions."""
-        return {
-            "path": str(self.path),
-            "size_bytes": self.size_bytes,
-            "library": self.library,
-            "calibration": self.calibration,
-            "cameras": [
-                {
-                    "name": camera.name,
-                    "image_size": None if camera.image_size is None else list(camera.image_size),
-                    "calibrated": camera.calibrated,
-                    "rms_px": camera.rms_px,
-                    "keypoint_messages": camera.keypoint_messages,
-                    "image_messages": camera.image_messages,
-                    "frames_present": camera.frames_present,
-                    "coverage": dict(zip(KEYPOINT_NAMES, camera.coverage.tolist(), strict=True)),
-                }
-                for camera in self.cameras
-            ],
-            "frame_source": self.frame_source,
-            "frame_count": self.frame_count,
-            "incomplete_frames": self.incomplete_frames,
-            "first_frame_ns": self.first_frame_ns,
-            "last_frame_ns": self.last_frame_ns,
-            "frame_period_ns": self.frame_period_ns,
-            "duration_s": self.duration_s,
-            "rate_fps": self.rate_fps,
-            "topics": [topic._asdict() for topic in self.topics],
-            "has_truth": self.has_truth,
-            "metadata": self.metadata,
-        }
-
-
-def session_info(path: str | Path, calib: Rig | None = None) -> SessionInfo:
-    """Summarise a session in one streaming pass over its keypoint messages (its images if it has no keypoints).
-
-    Raises
-    ------
-    SessionError
-        As :meth:`Session.open`, or on a malformed keypoint message.
-    """
-    session = Session.open(path, calib=calib)
-    n_cameras = len(session.cameras)
-    present = np.zeros(n_cameras, dtype=np.int64)
-    detected = np.zeros((n_cameras, N_KEYPOINTS), dtype=np.int64)
-    frame_count = incomplete = 0
-    first = last = None
-    source = "images" if session.has_images and not session.has_keypoints else "keypoints"
-    for frame in session.iter_frames(source=source):
-        frame_count += 1
-        incomplete += not frame.complete
-        present += frame.present
-        detected += np.isfinite(frame.points).all(axis=-1)
-        first = frame.timestamp_ns if first is None else first
-        last = frame.timestamp_ns
-    try:
-        period: int | None = session.frame_period_ns()
-    except SessionError:
-        period = None
-    cameras = []
-    for c, name in enumerate(session.cameras):
-        camera = session.rig[name] if session.rig is not None else session.recorded_camera(name)
-        cameras.append(
-            CameraSummary(
-                name=name,
-                image_size=session.image_size(name),
-                calibrated=camera is not None,
-                rms_px=None if camera is None else camera.rms_px,
-                keypoint_messages=session.message_count(keypoints_topic(name)),
-                image_messages=session.message_count(image_topic(name)),
-                frames_present=int(present[c]),
-                coverage=detected[c] / frame_count if frame_count else np.zeros(N_KEYPOINTS),
-            )
-        )
-    span = 0.0 if first is None or last is None else (last - first) / 1e9
-    return SessionInfo(
-        path=session.path,
-        size_bytes=session.reader.size_bytes,
-        library=session.reader.library,
-        cameras=tuple(cameras),
-        calibration=session.calibration_source,
-        frame_count=frame_count,
-        incomplete_frames=incomplete,
-        first_frame_ns=first,
-        last_frame_ns=last,
-        frame_period_ns=period,
-        frame_source=source,
-        duration_s=span + (period / 1e9 if period and frame_count else 0.0),
-        rate_fps=1e9 / period if period else None,
-        topics=tuple(session.channels()),
-        has_truth=session.has_truth,
-        metadata=session.metadata,
-    )
-
-
-def _size_text(size: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if size < 1024 or unit == "GiB":
-            return f"{size} B" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024  # type: ignore[assignment]
-    raise AssertionError("unreachable")
-
-
-def _shorten(text: str, limit: int = 90) -> str:
-    text = text.replace("\n", " ")
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters; see --json)"
-
-
-def format_info(info: SessionInfo) -> str:
-    """Human-readable description of a session (the output of ``mvcap info``)."""
-    lines = [
-        f"Session      {info.path}  ({_size_text(info.size_bytes)}, written by {info.library or 'unknown'})"
-    ]
-    source = {"session": "from the session", "override": "from --calib"}.get(
-        info.calibration or "", "incomplete"
-    )
-    lines.append(f"Cameras      {len(info.cameras)}  (calibration {source})")
-    name_width = max(len(camera.name) for camera in info.cameras)
-    for camera in info.cameras:
-        size = (
-            "size unknown" if camera.image_size is None else f"{camera.image_size[0]}x{camera.image_size[1]}"
-        )
-        if camera.calibrated:
-            state = "calibrated" + ("" if camera.rms_px is None else f" (rms {camera.rms_px:.3g} px)")
-        else:
-            state = "not calibrated"
-        lines.append(
-            f"  {camera.name:<{name_width}}  {size:>12}  {state:<26} "
-            f"{camera.keypoint_messages} keypoint messages, {camera.image_messages} images"
-        )
-    if info.frame_count:
-        incomplete = f"{info.incomplete_frames} incomplete (some camera missing)"
-        of_images = " of images" if info.frame_source == "images" else ""
-        lines.append(f"Frames       {info.frame_count} multi-view frames{of_images}, {incomplete}")
-        if info.frame_source == "images":
-            lines.append("             no 2D keypoints yet: `mvcap process` runs the hand detector on the images")
-        rate = "unknown" if info.rate_fps is None else f"{info.rate_fps:.3f} fps"
-        period = (
-            "" if info.frame_period_ns is None else f" (frame period {info.frame_period_ns / 1e6:.3f} ms)"
-        )
-        lines.append(f"Duration     {info.duration_s:.3f} s   rate {rate}{period}")
-        first, last = (info.first_frame_ns or 0) / 1e9, (info.last_frame_ns or 0) / 1e9
-        lines.append(f"Time range   {first:.6f} .. {last:.6f} s (log time)")
-    else:
-        lines.append("Frames       0 (no keypoint messages)")
-    lines.append(f"Ground truth {'yes' if info.has_truth else 'no'}")
-    lines.append("Topics")
-    topic_width = max(len(topic.topic) for topic in info.topics)
-    schema_width = max(len(topic.schema_name) for topic in info.topics)
-    for topic in sorted(info.topics, key=lambda topic: topic.topic):
-        lines.append(
-            f"  {topic.topic:<{topic_width}}  {topic.schema_name:<{schema_width}}  "
-            f"{topic.message_encoding:<8} {topic.message_count:>8}"
-        )
-    if info.frame_count:
-        lines.append("Detection coverage (fraction of frames with the keypoint detected)")
-        column = max(6, name_width + 1)
-        label_width = max(len(name) for name in (*KEYPOINT_NAMES, "(camera present)")) + 2
-        lines.append(f"  {'keypoint':<{label_width}}" + "".join(f"{c.name:>{column}}" for c in info.cameras))
-        lines.append(
-            f"  {'(camera present)':<{label_width}}"
-            + "".join(f"{c.frames_present / info.frame_count:>{column}.2f}" for c in info.cameras)
-        )
-        for k, name in enumerate(KEYPOINT_NAMES):
-            lines.append(
-                f"  {name:<{label_width}}" + "".join(f"{c.coverage[k]:>{column}.2f}" for c in info.cameras)
-            )
-        lines.append(
-            f"  {'(all keypoints)':<{label_width}}"
-            + "".join(f"{c.coverage.mean():>{column}.2f}" for c in info.cameras)
-        )
-    session_metadata = info.metadata.get(METADATA_NAME)
-    if session_metadata:
-        lines.append(f"Metadata     {METADATA_NAME}")
-        key_width = max(len(key) for key in session_metadata)
-        lines.extend(f"  {key:<{key_width}}  {_shorten(value)}" for key, value in session_metadata.items())
-    others = [name for name in info.metadata if name != METADATA_NAME]
-    if others:
-        lines.append(f"Other metadata records: {', '.join(others)}")
-    return "\n".join(lines)
