@@ -32,7 +32,7 @@ import numpy as np
 
 from mvcap.errors import MvcapError
 from mvcap.formats.foxglove import WORLD_FRAME
-from mvcap.formats.mcap_io import ChannelInfo, DecodedMessage, McapFormatError, McapReader
+from mvcap.formats.mcap_reader import ChannelInfo, DecodedMessage, McapFormatError, McapReader
 from mvcap.formats.session_schema import (
     _CAMERA_TOPIC,
     _RESERVED_NAMES,

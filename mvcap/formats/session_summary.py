@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from mvcap.formats.mcap_io import ChannelInfo
+from mvcap.formats.mcap_reader import ChannelInfo
 from mvcap.formats.session import Session, SessionError
 from mvcap.formats.session_schema import METADATA_NAME, image_topic, keypoints_topic
 from mvcap.geometry.camera import Rig

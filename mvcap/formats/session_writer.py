@@ -10,7 +10,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from mvcap.formats.foxglove import camera_calibration, rig_transforms
-from mvcap.formats.mcap_io import McapWriter, nan_to_none
+from mvcap.formats.mcap_writer import McapWriter, nan_to_none
 from mvcap.formats.session_schema import (
     _IMAGE_FORMATS,
     DETECTION_TRUTH_SCHEMA,
