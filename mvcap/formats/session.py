@@ -7,7 +7,7 @@ A session is an MCAP file (see ``docs/session-format.md`` for the full specifica
 - ``/<cam>/image``        foxglove.CompressedImage (protobuf), optional.
 - ``/<cam>/keypoints2d``  ``mvcap.Keypoints2D`` (JSON): 21 keypoints in pixels of the distorted image.
 - ``/truth/...``          simulated ground truth (3D keypoints, hand state, detection flags).
-- metadata ``mvcap.formats.session``: generator, version, command line, seed, fps, ...
+- metadata ``mvcap.session``: generator, version, command line, seed, fps, ...
 
 Cameras need not be synchronised: :func:`iter_groups` groups per-camera keypoint messages into
 multi-view frames by capture time (the message log time), streaming, with bounded memory.

@@ -40,7 +40,7 @@ TF_TOPIC = "/tf"
 TRUTH_KEYPOINTS3D_TOPIC = "/truth/keypoints3d"
 TRUTH_HAND_STATE_TOPIC = "/truth/hand_state"
 METADATA_NAME = "mvcap.session"
-#: Version of this format, stored in the ``mvcap.formats.session`` metadata as ``format``.
+#: Version of this format, stored in the ``mvcap.session`` metadata as ``format``.
 FORMAT = "mvcap.session/1"
 
 CALIBRATION_SCHEMA = "foxglove.CameraCalibration"

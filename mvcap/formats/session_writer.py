@@ -71,7 +71,7 @@ class SessionWriter:
     path : path
         Output ``.mcap``.
     metadata : dict of str to str, optional
-        Stored as the ``mvcap.formats.session`` metadata record, with ``format`` set to this format's version.
+        Stored as the ``mvcap.session`` metadata record, with ``format`` set to this format's version.
     compression : {"zstd", "lz4", "none"}
 
     Notes

@@ -579,7 +579,7 @@ def import_videos(
     show_progress : bool
         Report progress (:func:`mvcap.progress.progress`).
     metadata : mapping of str to str, optional
-        More ``mvcap.formats.session`` metadata (e.g. ``command``).
+        More ``mvcap.session`` metadata (e.g. ``command``).
 
     Returns
     -------
