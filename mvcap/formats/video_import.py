@@ -31,7 +31,7 @@ import numpy as np
 
 from mvcap.errors import MvcapError
 from mvcap.files import read_text
-from mvcap.formats.calib_import import ForeignCalibration
+from mvcap.formats.calib_import import ForeignCalibration, _size_text
 from mvcap.formats.session import SessionWriter
 from mvcap.geometry.camera import Rig
 from mvcap.progress import progress
@@ -485,10 +485,6 @@ def _check_counts(counts: Mapping[_Video, int], what: str) -> None:
         )
 
 
-def _size_text(size: tuple[int, int]) -> str:
-    return f"{size[0]}x{size[1]}"
-
-
 def _camera_frames(
     index: int,
     video: _Video,
@@ -534,6 +530,56 @@ def _camera_frames(
             data = encoded.tobytes()
         counts[index] += 1
         yield time, index, data
+
+
+def _check_options(quality: int, max_frames: int | None) -> None:
+    if not (isinstance(quality, int) and 1 <= quality <= 100):
+        raise VideoImportError(f"--quality must be an integer in 1..100, got {quality!r}")
+    if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 1):
+        raise VideoImportError(f"max_frames must be a positive integer, got {max_frames!r}")
+
+
+def _matched_videos(videos: Mapping[str, Path] | Sequence[Path], names: Sequence[str]) -> dict[str, Path]:
+    """Camera name -> video, in calibration order: as given (checked against ``names``) or by file name."""
+    if isinstance(videos, Mapping):
+        matched = {str(name): Path(path) for name, path in videos.items()}
+        if set(matched) != set(names):
+            raise VideoImportError(
+                f"videos given for cameras {', '.join(matched)} but the calibration has {', '.join(names)}"
+            )
+        return {name: matched[name] for name in names}
+    return match_videos(find_videos([Path(p) for p in videos]), names)
+
+
+def _check_sizes(opened: Sequence[_Video], rig: Rig) -> None:
+    """Every video's frame size is its camera's calibrated image size."""
+    for video in opened:
+        expected = tuple(rig[video.camera].image_size)
+        if expected != video.size:
+            raise VideoImportError(
+                f"{video.path}: frames are {_size_text(video.size)} but the calibration of camera "
+                f"{video.camera!r} is for {_size_text(expected)} images: calibrate on frames as recorded, or "
+                "crop/resize the videos as the calibration images were (handpose3d's calibration is for "
+                "720x720 crops of 1280x720 frames)"
+            )
+
+
+def _checked_rig(
+    rig: Rig | ForeignCalibration, opened: Sequence[_Video], max_rate_mismatch: float
+) -> tuple[Rig, tuple[str, ...]]:
+    """The rig, with the videos' frame sizes where a foreign calibration records none, and the cameras so sized.
+
+    Checks each video's frame size against its camera, and the videos' frame rates and declared frame counts
+    against each other.
+    """
+    sized_from_video: tuple[str, ...] = ()
+    if not isinstance(rig, Rig):
+        sized_from_video = tuple(rig.unsized_cameras)
+        rig = rig.to_rig({video.camera: video.size for video in opened})
+    _check_sizes(opened, rig)
+    _check_rates(opened, max_rate_mismatch)
+    _check_counts({video: video.declared_frames for video in opened}, "frames declared")
+    return rig, sized_from_video
 
 
 def import_videos(
@@ -593,20 +639,8 @@ def import_videos(
     CalibrationImportError
         The foreign calibration cannot be read.
     """
-    if not (isinstance(quality, int) and 1 <= quality <= 100):
-        raise VideoImportError(f"--quality must be an integer in 1..100, got {quality!r}")
-    if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 1):
-        raise VideoImportError(f"max_frames must be a positive integer, got {max_frames!r}")
-    names = rig.names if isinstance(rig, Rig) else rig.camera_names
-    if isinstance(videos, Mapping):
-        matched = {str(name): Path(path) for name, path in videos.items()}
-        if set(matched) != set(names):
-            raise VideoImportError(
-                f"videos given for cameras {', '.join(matched)} but the calibration has {', '.join(names)}"
-            )
-        matched = {name: matched[name] for name in names}
-    else:
-        matched = match_videos(find_videos([Path(p) for p in videos]), names)
+    _check_options(quality, max_frames)
+    matched = _matched_videos(videos, rig.names if isinstance(rig, Rig) else rig.camera_names)
     source, csv_files = _timestamp_files(matched, fps, timestamps)
     csv_times = {name: read_timestamps_csv(path) for name, path in csv_files.items()}
 
@@ -614,44 +648,16 @@ def import_videos(
     try:
         for name, path in matched.items():
             opened.append(_Video(name, path, passthrough))
-        sized_from_video: tuple[str, ...] = ()
-        if not isinstance(rig, Rig):
-            sized_from_video = tuple(rig.unsized_cameras)
-            rig = rig.to_rig({video.camera: video.size for video in opened})
-        for video in opened:
-            expected = tuple(rig[video.camera].image_size)
-            if expected != video.size:
-                raise VideoImportError(
-                    f"{video.path}: frames are {_size_text(video.size)} but the calibration of camera "
-                    f"{video.camera!r} is for {_size_text(expected)} images: calibrate on frames as recorded, or "
-                    "crop/resize the videos as the calibration images were (handpose3d's calibration is for "
-                    "720x720 crops of 1280x720 frames)"
-                )
-        _check_rates(opened, max_rate_mismatch)
-        _check_counts({video: video.declared_frames for video in opened}, "frames declared")
+        rig, sized_from_video = _checked_rig(rig, opened, max_rate_mismatch)
         summary_cameras = _write_session(
-            opened,
-            rig,
-            Path(out),
-            source,
-            fps,
-            csv_times,
-            csv_files,
-            max_frames,
-            quality,
-            passthrough,
-            show_progress,
+            opened, rig, Path(out), source, fps, csv_times, csv_files, max_frames, quality, passthrough, show_progress,
             metadata,
         )
     finally:
         for video in opened:
             video.close()
     summary = ImportSummary(
-        path=Path(out),
-        cameras=summary_cameras,
-        timestamps=source,
-        passthrough=passthrough,
-        quality=quality,
+        path=Path(out), cameras=summary_cameras, timestamps=source, passthrough=passthrough, quality=quality,
         image_size_from_video=sized_from_video,
     )
     log.info("%s", summary.describe())
@@ -672,8 +678,7 @@ def _write_session(
     show_progress: bool,
     extra_metadata: Mapping[str, str] | None,
 ) -> tuple[CameraImport, ...]:
-    from mvcap import __version__
-
+    """Stream every camera's frames, merged in capture-time order, into the session at ``out``."""
     counts = [0] * len(opened)
     first: list[int | None] = [None] * len(opened)
     last: list[int | None] = [None] * len(opened)
@@ -693,21 +698,7 @@ def _write_session(
     ]
     # Each camera's stream is in time order; merging them keeps one pending frame per camera in memory.
     merged = heapq.merge(*streams, key=lambda item: (item[0], item[1]))
-    metadata = {
-        "generator": "mvcap import videos",
-        "mvcap_version": __version__,
-        "videos": json.dumps({video.camera: video.path.name for video in opened}, separators=(",", ":")),
-        "timestamps": source,
-        "images": "passthrough" if passthrough else f"jpeg quality {quality}",
-    }
-    if fps is not None:
-        metadata["fps"] = repr(float(fps))
-    elif all(video.fps > 0 for video in opened) and len({video.fps for video in opened}) == 1:
-        metadata["fps"] = repr(opened[0].fps)
-    clashes = sorted(set(extra_metadata or {}) & set(metadata))
-    if clashes:
-        raise VideoImportError(f"extra metadata may not replace {', '.join(clashes)}")
-    metadata.update(extra_metadata or {})
+    metadata = _session_metadata(opened, source, fps, quality, passthrough, extra_metadata)
     declared = [min(v.declared_frames, max_frames or v.declared_frames) for v in opened]
     total = sum(declared) if all(declared) else None
     with SessionWriter(out, metadata=metadata) as writer:
@@ -724,6 +715,47 @@ def _write_session(
             first[index] = time if first[index] is None else first[index]
             last[index] = time
         _check_complete(opened, counts, csv_times, csv_files, max_frames)
+    return _camera_imports(opened, counts, first, last, csv_files, source)
+
+
+def _session_metadata(
+    opened: Sequence[_Video],
+    source: str,
+    fps: float | None,
+    quality: int,
+    passthrough: bool,
+    extra_metadata: Mapping[str, str] | None,
+) -> dict[str, str]:
+    """The ``mvcap.session`` metadata: the importer's entries, then ``extra_metadata`` (which may not replace them)."""
+    from mvcap import __version__
+
+    metadata = {
+        "generator": "mvcap import videos",
+        "mvcap_version": __version__,
+        "videos": json.dumps({video.camera: video.path.name for video in opened}, separators=(",", ":")),
+        "timestamps": source,
+        "images": "passthrough" if passthrough else f"jpeg quality {quality}",
+    }
+    if fps is not None:
+        metadata["fps"] = repr(float(fps))
+    elif all(video.fps > 0 for video in opened) and len({video.fps for video in opened}) == 1:
+        metadata["fps"] = repr(opened[0].fps)
+    clashes = sorted(set(extra_metadata or {}) & set(metadata))
+    if clashes:
+        raise VideoImportError(f"extra metadata may not replace {', '.join(clashes)}")
+    metadata.update(extra_metadata or {})
+    return metadata
+
+
+def _camera_imports(
+    opened: Sequence[_Video],
+    counts: Sequence[int],
+    first: Sequence[int | None],
+    last: Sequence[int | None],
+    csv_files: Mapping[str, Path],
+    source: str,
+) -> tuple[CameraImport, ...]:
+    """What was written for each camera, from its frame count and first and last capture times."""
     return tuple(
         CameraImport(
             name=video.camera,
