@@ -1,12 +1,12 @@
 """mvcap's multi-camera calibration side by side with aniposelib's ``CameraGroup.calibrate_rows`` (issue 4).
 
 Both tools get the same synthetic ChArUco detections, made here from a fixed seed: board poses spread over
-the volume the cameras share (:func:`mvcap.sim.boards.sample_board_poses`), the true corners projected
+the volume the cameras share (:func:`mvcap.sim.board_poses.sample_board_poses`), the true corners projected
 with lens distortion (:meth:`mvcap.geometry.camera.Camera.project`), views more oblique than 70 deg and corners
-outside the image dropped (:func:`mvcap.sim.boards.visible_corners`), views with fewer than 6 corners
+outside the image dropped (:func:`mvcap.sim.board_views.visible_corners`), views with fewer than 6 corners
 dropped, Gaussian noise on every corner and, in one variant, a share of gross outliers. Data sets: the
 sample rig ``calib/sample_rig_truth.yaml`` (4 cameras) with 0.3 px noise, 0.05 px noise, and 0.3 px noise
-plus 2 % outliers (10-40 px off); ``mvcap.sim.simulate.make_rig(8, seed=1)`` with 0.3 px noise (``--full``: also
+plus 2 % outliers (10-40 px off); ``mvcap.sim.rig.make_rig(8, seed=1)`` with 0.3 px noise (``--full``: also
 with 0.05 px and with outliers).
 
 Methods, each started from the same intrinsics, (a) the true ones or (b) a per-camera
@@ -67,8 +67,9 @@ from mvcap.calibration.calibrate import ViewDetection, calibrate_intrinsics, vie
 from mvcap.errors import MvcapError
 from mvcap.formats.rig_io import load_rig
 from mvcap.geometry.camera import Camera, Rig
-from mvcap.sim.boards import sample_board_poses, true_corner_pixels, visible_corners
-from mvcap.sim.simulate import make_rig
+from mvcap.sim.board_poses import sample_board_poses
+from mvcap.sim.board_views import true_corner_pixels, visible_corners
+from mvcap.sim.rig import make_rig
 
 from _report import machine, table, update_section
 

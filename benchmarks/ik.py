@@ -56,7 +56,8 @@ from mvcap.geometry.camera import Rig  # noqa: E402
 from mvcap.hand.model import FINGERS, JOINT_NAMES, HandModel, forward_kinematics  # noqa: E402
 from mvcap.pipeline.runner import RunSummary, load_pipeline, process_session  # noqa: E402
 from mvcap.pipeline.stages import HAND_MODEL, POINTS3D, STAGE_CLASSES, StageContext, hand_model_from_batch  # noqa: E402
-from mvcap.sim.simulate import SimulationConfig, simulate_session  # noqa: E402
+from mvcap.sim.config import SimulationConfig  # noqa: E402
+from mvcap.sim.simulate import simulate_session  # noqa: E402
 
 from _report import machine, table, update_section  # noqa: E402
 

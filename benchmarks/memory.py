@@ -13,7 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from mvcap.sim.simulate import SimulationConfig, simulate_session
+from mvcap.sim.config import SimulationConfig
+from mvcap.sim.simulate import simulate_session
 
 from _report import machine, table, update_section
 

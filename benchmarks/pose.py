@@ -30,7 +30,7 @@ from mvcap.files import atomic_path  # noqa: E402
 from mvcap.geometry.pose import lms_rigid  # noqa: E402
 from mvcap.hand.model import JOINT_LIMITS, HandModel, forward_kinematics  # noqa: E402
 from mvcap.hand.palm_pose import lms_palm_pose, ls_palm_pose  # noqa: E402
-from mvcap.sim.simulate import WORKSPACE_CENTER  # noqa: E402
+from mvcap.sim.rig import WORKSPACE_CENTER  # noqa: E402
 
 from _report import machine, median_time, table, update_section  # noqa: E402
 

@@ -1,9 +1,9 @@
 """Robust triangulation: speed and accuracy of mvcap against plain DLT and aniposelib (issue 5).
 
-Data (seeded): random hands (21 keypoints each) near the workspace centre of ``mvcap.sim.simulate.make_rig``
+Data (seeded): random hands (21 keypoints each) near the workspace centre of ``mvcap.sim.rig.make_rig``
 (4 cameras unless stated), projected with lens distortion, 1 px Gaussian noise, and gross outliers in two
 variants: "far" moves 20 % of the detections 30-200 px in a random direction; "simulator" is
-:func:`mvcap.sim.simulate.simulate_detections` with 20 % outliers of its three kinds (random point in the
+:func:`mvcap.sim.detections.simulate_detections` with 20 % outliers of its three kinds (random point in the
 hand's box, neighbouring finger, mirrored across the hand's axis), no dropout, occlusion or jitter.
 
 Methods on the same pixels: ``triangulate_robust`` (mvcap, default options), ``triangulate_rig`` (mvcap's
@@ -42,7 +42,9 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from mvcap.geometry.camera import Rig  # noqa: E402
 from mvcap.geometry.triangulation import triangulate_rig, triangulate_robust  # noqa: E402
 from mvcap.hand.model import HandModel, forward_kinematics  # noqa: E402
-from mvcap.sim.simulate import WORKSPACE_CENTER, SimulationConfig, make_rig, simulate_detections  # noqa: E402
+from mvcap.sim.config import SimulationConfig  # noqa: E402
+from mvcap.sim.detections import simulate_detections  # noqa: E402
+from mvcap.sim.rig import WORKSPACE_CENTER, make_rig  # noqa: E402
 
 from _report import machine, table, update_section  # noqa: E402
 

@@ -90,7 +90,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
 
 
 def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
-    from mvcap.sim.simulate import SimulationConfig
+    from mvcap.sim.config import SimulationConfig
 
     defaults = SimulationConfig()
     parser = subparsers.add_parser(
@@ -126,7 +126,8 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
 
 def _run_simulate(args: argparse.Namespace) -> int:
     from mvcap.progress import log_to_file
-    from mvcap.sim.simulate import SimulationConfig, simulate_session
+    from mvcap.sim.config import SimulationConfig
+    from mvcap.sim.simulate import simulate_session
 
     rig = _load_calib(args.rig)
     if rig is not None and args.cameras is not None and args.cameras != len(rig):

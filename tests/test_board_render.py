@@ -1,4 +1,4 @@
-"""Tests of mvcap.sim.boards: physically exact synthetic board images and calibration data sets."""
+"""Tests of mvcap.sim.board_views, board_images, board_poses and boards: exact synthetic board images and data sets."""
 
 from __future__ import annotations
 
@@ -12,19 +12,16 @@ import yaml
 
 from mvcap.calibration.board import SAMPLE_BOARD, Board, BoardError, detect_corners, load_board
 from mvcap.geometry.camera import Camera, Rig
-from mvcap.sim.boards import (
-    MAX_VIEW_ANGLE_DEG,
+from mvcap.sim.board_images import (
     _render_coverage,
     board_texture,
     matched_pixels_per_square,
     pixel_corner_rays,
-    render_boards,
     render_view,
-    sample_board_poses,
-    true_corner_pixels,
-    view_angle_deg,
-    visible_corners,
 )
+from mvcap.sim.board_poses import sample_board_poses
+from mvcap.sim.board_views import MAX_VIEW_ANGLE_DEG, true_corner_pixels, view_angle_deg, visible_corners
+from mvcap.sim.boards import render_boards
 
 WIDTH, HEIGHT = 640, 480
 CHESSBOARD = Board(type="chessboard", inner_corners=(6, 4), square_length=0.04)

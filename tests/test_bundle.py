@@ -28,7 +28,8 @@ from mvcap.calibration.bundle import (
 )
 from mvcap.formats.rig_io import load_rig
 from mvcap.geometry.camera import Camera, Rig
-from mvcap.sim.boards import sample_board_poses, true_corner_pixels, visible_corners
+from mvcap.sim.board_poses import sample_board_poses
+from mvcap.sim.board_views import true_corner_pixels, visible_corners
 
 ROOT = Path(__file__).resolve().parents[1]
 TRUE_RIG = load_rig(ROOT / "calib" / "sample_rig_truth.yaml")

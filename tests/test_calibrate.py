@@ -1,6 +1,6 @@
 """Tests of mvcap.calibration.calibrate: ``mvcap calibrate boards/`` from inputs to outputs.
 
-The synthetic data sets are rendered here with :mod:`mvcap.sim.boards` (640 x 480, exact projection plus
+The synthetic data sets are rendered here with :mod:`mvcap.sim.board_images` (640 x 480, exact projection plus
 blur and noise), so the true rig is known. Their tolerances scale the issue's targets for the 1280 x 720
 sample (1 mm, 0.05 deg, 0.2 %) by two: half the focal length doubles the angular size of the same corner
 noise, and half the board poses raise the error by about sqrt(2) again.
@@ -40,7 +40,9 @@ from mvcap.errors import MvcapError
 from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import load_anipose, load_rig
 from mvcap.geometry.camera import Camera, Rig
-from mvcap.sim.boards import render_view, sample_board_poses, true_corner_pixels, visible_corners
+from mvcap.sim.board_images import render_view
+from mvcap.sim.board_poses import sample_board_poses
+from mvcap.sim.board_views import true_corner_pixels, visible_corners
 from tests.foxglove_check import foxglove_read_check
 
 REPO = Path(__file__).resolve().parents[1]
@@ -709,7 +711,7 @@ def test_a_view_without_a_fittable_pose_is_rejected_not_fatal() -> None:
     from mvcap.calibration.board import SAMPLE_BOARD
     from mvcap.calibration.calibrate import ViewDetection, calibrate_intrinsics
     from mvcap.formats.rig_io import load_rig
-    from mvcap.sim.boards import sample_board_poses
+    from mvcap.sim.board_poses import sample_board_poses
 
     camera = load_rig(REPO / "calib" / "sample_rig_truth.yaml")["cam0"]
     objects = SAMPLE_BOARD.object_points()

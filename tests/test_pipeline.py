@@ -24,7 +24,8 @@ from mvcap.pipeline.replay import replay_run
 from mvcap.pipeline.run_folder import file_sha256, run_is_up_to_date
 from mvcap.pipeline.runner import load_pipeline, process_session
 from mvcap.pipeline.stages import csv_header
-from mvcap.sim.simulate import SimulationConfig, simulate_session
+from mvcap.sim.config import SimulationConfig
+from mvcap.sim.simulate import simulate_session
 
 REPO = Path(__file__).resolve().parents[1]
 LS = REPO / "pipelines" / "hand_multicam_ls.yaml"

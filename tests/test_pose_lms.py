@@ -10,7 +10,7 @@ from mvcap.geometry.pose import PoseError, fit_rigid_triples, haralick_pose, lms
 from mvcap.geometry.rigid import fit_rigid
 from mvcap.hand.model import JOINT_LIMITS, PALM_KEYPOINTS, HandModel, forward_kinematics
 from mvcap.hand.palm_pose import lms_palm_pose, ls_palm_pose
-from mvcap.sim.simulate import WORKSPACE_CENTER, make_rig
+from mvcap.sim.rig import WORKSPACE_CENTER, make_rig
 
 HAND = HandModel.default()
 #: 1 px at 0.8 m with a ~800 px focal length is ~1 mm; per axis 1 mm / sqrt(3).

@@ -610,8 +610,9 @@ def test_is_ros2_bag(tmp_path: Path) -> None:
 
 
 def test_simulated_session_through_a_bag(tmp_path: Path) -> None:
-    from mvcap.sim.simulate import SimulationConfig, simulate_session
-    from mvcap.sim.simulate import make_rig as make_simulated_rig
+    from mvcap.sim.config import SimulationConfig
+    from mvcap.sim.rig import make_rig as make_simulated_rig
+    from mvcap.sim.simulate import simulate_session
 
     rig = make_simulated_rig(2, image_size=(160, 120), seed=3)
     config = SimulationConfig(n_cameras=2, n_frames=6, seed=3, images=True)

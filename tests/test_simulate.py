@@ -20,24 +20,12 @@ from mvcap.hand.model import (
     forward_kinematics,
     within_limits,
 )
-from mvcap.sim.simulate import (
-    EPOCH_NS,
-    HARD_STRETCH_FRAMES,
-    WORKSPACE_CENTER,
-    SimulationConfig,
-    SimulationError,
-    capture_keypoints,
-    encode_jpeg,
-    make_rig,
-    motion_continuity,
-    motion_phases,
-    nominal_times_ns,
-    palm_occlusion,
-    render_image,
-    simulate_detections,
-    simulate_motion,
-    simulate_session,
-)
+from mvcap.sim.config import SimulationConfig, SimulationError
+from mvcap.sim.detections import EPOCH_NS, capture_keypoints, nominal_times_ns, palm_occlusion, simulate_detections
+from mvcap.sim.motion import HARD_STRETCH_FRAMES, motion_continuity, motion_phases, simulate_motion
+from mvcap.sim.render import encode_jpeg, render_image
+from mvcap.sim.rig import WORKSPACE_CENTER, make_rig
+from mvcap.sim.simulate import simulate_session
 
 REPO = Path(__file__).resolve().parents[1]
 HAND = HandModel.default()

@@ -19,7 +19,8 @@ from mvcap.pipeline.definition import with_overrides
 from mvcap.pipeline.replay import replay_run
 from mvcap.pipeline.runner import load_pipeline, process_session
 from mvcap.pipeline.stages import STAGE_CLASSES, StageContext
-from mvcap.sim.simulate import SimulationConfig, simulate_session
+from mvcap.sim.config import SimulationConfig
+from mvcap.sim.simulate import simulate_session
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sample_logs" / "demo.mcap"

@@ -15,7 +15,7 @@ from mvcap.geometry.triangulation import (
     triangulate_rig,
 )
 from mvcap.hand.model import HandModel, forward_kinematics
-from mvcap.sim.simulate import WORKSPACE_CENTER, make_rig
+from mvcap.sim.rig import WORKSPACE_CENTER, make_rig
 
 RIG = make_rig(4)
 PROJECTIONS = extrinsic_matrices(RIG)

@@ -19,7 +19,9 @@ from mvcap.geometry.triangulation import (
     triangulate_robust,
 )
 from mvcap.hand.model import HandModel, forward_kinematics
-from mvcap.sim.simulate import WORKSPACE_CENTER, SimulationConfig, make_rig, simulate_detections
+from mvcap.sim.config import SimulationConfig
+from mvcap.sim.detections import simulate_detections
+from mvcap.sim.rig import WORKSPACE_CENTER, make_rig
 
 RIG = make_rig(4)
 

@@ -106,7 +106,7 @@ def triangulate_dlt(
     -----
     Unit-length rows make the solution independent of how each projection matrix is scaled (any
     ``s P_c`` is the same camera) and stop views with longer focal lengths from dominating when pixel
-    coordinates are used. Measured on the 4-camera rig of :func:`mvcap.sim.simulate.make_rig` (20 000
+    coordinates are used. Measured on the 4-camera rig of :func:`mvcap.sim.rig.make_rig` (20 000
     points, 1 px noise): with normalised coordinates and ``[R | t]`` the scaling changes nothing
     measurable (RMS 3D error 0.911 mm either way, noise-free errors ~2e-16 m, ``A`` has singular-value
     ratios s1/s3 ~ 1.3); with undistorted pixels and ``K [R | t]`` it lowers the RMS error from 0.927 to
@@ -614,7 +614,7 @@ def triangulate_robust(
     hypothesis is fitted to two views only and is uncertain itself: a third view's residual has
     covariance ``noise_px^2 (I + J_c Cov_ab J_c^T)``, ``Cov_ab`` the two-view covariance in units of
     ``noise_px^2``. Its largest eigenvalue ``k`` (99th percentile over the workspace) is 0.5-6 for the
-    pairs of :func:`mvcap.sim.simulate.make_rig` (4 cameras), up to 16 for the narrowest pairs of 8
+    pairs of :func:`mvcap.sim.rig.make_rig` (4 cameras), up to 16 for the narrowest pairs of 8
     cameras; ``k <= 3`` means a residual sigma of at most ``2 noise_px``, hence the margin of 2. The
     hypothesis stage only has to find one good pair per point: measured with 1 px noise, a third view
     is wrongly rejected by a pair's hypothesis in 0.05 % (median pair; worst pair 0.3 % with 4

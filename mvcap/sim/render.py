@@ -2,12 +2,14 @@
 
 The images exist for looking at a simulated session (Foxglove, video export) and for exercising the
 image path of the pipeline; the simulated 2D keypoints come from the detection model in
-:mod:`mvcap.sim.simulate`, not from these pixels. Everything is projected with :meth:`Camera.project`,
+:mod:`mvcap.sim.detections`, not from these pixels. Everything is projected with :meth:`Camera.project`,
 lens distortion included, so the drawing agrees with the keypoints to within the drawing's
 sub-pixel rounding: each bone is drawn as a polyline through distorted projections of points along it.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -136,34 +138,11 @@ def render_image(
     range, the palm polygon is Lambert-shaded by its normal, and each capsule gets a narrower,
     lighter core offset towards the light for a cylindrical look.
     """
-    width, height = camera.image_size
-    if background is None:
-        image = np.full((height, width, 3), 128, dtype=np.uint8)
-    else:
-        if background.shape != (height, width, 3):
-            raise ValueError(f"background must have shape {(height, width, 3)}, got {background.shape}")
-        image = background.copy()
+    image = _canvas(camera, background)
     keypoints3d = np.asarray(keypoints3d, dtype=np.float64)
-    focal = float(camera.K[0, 0])
-
-    starts, ends, radii = _bone_table(keypoints3d, radius_scale)
-    fractions = np.linspace(0.0, 1.0, _SAMPLES_PER_BONE)[None, :, None]
-    samples = starts[:, None, :] + fractions * (ends - starts)[:, None, :]  # (B, S, 3)
-    sample_depths = camera.world_to_camera(samples)[..., 2]
-    sample_pixels = camera.project(samples)  # (B, S, 2), NaN behind the camera
-    bone_depths = sample_depths.mean(axis=1)
-
-    palm = keypoints3d[_PALM_OUTLINE]
-    palm_ring = palm[:, None, :] + fractions * (np.roll(palm, -1, axis=0) - palm)[:, None, :]
-    palm_ring = palm_ring[:, :-1].reshape(-1, 3)  # outline sampled densely, to follow the distortion
-    palm_pixels = camera.project(palm_ring)
-    palm_depth = float(camera.world_to_camera(palm).mean(axis=0)[2])
-    triangles = keypoints3d[_PALM_FAN]
-    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]).sum(axis=0)
-    view = camera.center - palm.mean(axis=0)
-    cosine = abs(float(normals @ view)) / max(float(np.linalg.norm(normals) * np.linalg.norm(view)), 1e-12)
-
-    all_depths = np.concatenate([sample_depths.ravel(), [palm_depth]])
+    bones = _project_bones(camera, keypoints3d, radius_scale)
+    palm = _project_palm(camera, keypoints3d)
+    all_depths = np.concatenate([bones.sample_depths.ravel(), [palm.depth]])
     valid_depths = all_depths[all_depths > 0]
     if valid_depths.size == 0:
         return image
@@ -174,38 +153,114 @@ def render_image(
         return 1.05 - 0.35 * (depth - near) / span
 
     # Index -1 is the palm polygon; drawn far to near.
-    order = sorted([*range(len(radii)), -1], key=lambda i: -(palm_depth if i < 0 else bone_depths[i]))
-    light = _LIGHT_DIRECTION_PX
+    order = sorted([*range(len(bones.radii)), -1], key=lambda i: -(palm.depth if i < 0 else bones.depths[i]))
     for index in order:
         if index < 0:
-            if palm_depth <= 0 or not np.all(np.isfinite(palm_pixels)):
+            if palm.depth <= 0 or not np.all(np.isfinite(palm.pixels)):
                 continue
-            colour = _shade(depth_factor(palm_depth) * (0.55 + 0.45 * cosine) * 0.97)
-            cv2.fillPoly(image, [_fixed(palm_pixels)], colour, cv2.LINE_AA, _SHIFT)
+            colour = _shade(depth_factor(palm.depth) * (0.55 + 0.45 * palm.cosine) * 0.97)
+            cv2.fillPoly(image, [_fixed(palm.pixels)], colour, cv2.LINE_AA, _SHIFT)
             continue
-        pixels = sample_pixels[index]
-        depths = sample_depths[index]
+        pixels = bones.sample_pixels[index]
+        depths = bones.sample_depths[index]
         if np.any(depths <= 0.01) or not np.all(np.isfinite(pixels)):
             continue
-        depth = float(bone_depths[index])
-        radius_px = focal * radii[index] / depth
-        factor = depth_factor(depth)
-        thickness = max(1, round(2 * radius_px))
-        cv2.polylines(image, [_fixed(pixels)], False, _shade(0.82 * factor), thickness, cv2.LINE_AA, _SHIFT)
-        for end in (0, -1):
-            cv2.circle(
-                image,
-                tuple(_fixed(pixels[end])[0, 0]),
-                round(radius_px * (1 << _SHIFT)),
-                _shade(0.82 * factor),
-                -1,
-                cv2.LINE_AA,
-                _SHIFT,
-            )
-        core = max(1, round(0.9 * radius_px))
-        core_pixels = pixels + 0.35 * radius_px * light
-        cv2.polylines(image, [_fixed(core_pixels)], False, _shade(1.0 * factor), core, cv2.LINE_AA, _SHIFT)
+        depth = float(bones.depths[index])
+        _draw_capsule(image, pixels, float(camera.K[0, 0]) * bones.radii[index] / depth, depth_factor(depth))
     return image
+
+
+def _canvas(camera: Camera, background: np.ndarray | None) -> np.ndarray:
+    """A copy of ``background`` (checked against the camera's image size), or plain mid grey: (H, W, 3) uint8."""
+    width, height = camera.image_size
+    if background is None:
+        return np.full((height, width, 3), 128, dtype=np.uint8)
+    if background.shape != (height, width, 3):
+        raise ValueError(f"background must have shape {(height, width, 3)}, got {background.shape}")
+    return background.copy()
+
+
+@dataclass(frozen=True, eq=False)
+class _Bones:
+    """The hand's capsules as a camera sees them, B capsules sampled at S points along each.
+
+    Attributes
+    ----------
+    radii : array, shape (B,)
+        Capsule radii (m).
+    sample_depths : array, shape (B, S)
+        Camera-frame depth of each sample point (m).
+    sample_pixels : array, shape (B, S, 2)
+        Distorted projections of the sample points; NaN behind the camera.
+    depths : array, shape (B,)
+        Mean sample depth of each capsule (the painter's order).
+    """
+
+    radii: np.ndarray
+    sample_depths: np.ndarray
+    sample_pixels: np.ndarray
+    depths: np.ndarray
+
+
+def _project_bones(camera: Camera, keypoints3d: np.ndarray, radius_scale: float) -> _Bones:
+    starts, ends, radii = _bone_table(keypoints3d, radius_scale)
+    fractions = np.linspace(0.0, 1.0, _SAMPLES_PER_BONE)[None, :, None]
+    samples = starts[:, None, :] + fractions * (ends - starts)[:, None, :]  # (B, S, 3)
+    sample_depths = camera.world_to_camera(samples)[..., 2]
+    sample_pixels = camera.project(samples)  # (B, S, 2), NaN behind the camera
+    return _Bones(radii, sample_depths, sample_pixels, sample_depths.mean(axis=1))
+
+
+@dataclass(frozen=True, eq=False)
+class _Palm:
+    """The palm polygon as a camera sees it.
+
+    Attributes
+    ----------
+    pixels : array, shape (N, 2)
+        Distorted projection of the densely sampled palm outline.
+    depth : float
+        Mean camera-frame depth of the palm keypoints (m).
+    cosine : float
+        ``|cos|`` of the angle between the palm normal and the direction to the camera (Lambert shading).
+    """
+
+    pixels: np.ndarray
+    depth: float
+    cosine: float
+
+
+def _project_palm(camera: Camera, keypoints3d: np.ndarray) -> _Palm:
+    fractions = np.linspace(0.0, 1.0, _SAMPLES_PER_BONE)[None, :, None]
+    palm = keypoints3d[_PALM_OUTLINE]
+    palm_ring = palm[:, None, :] + fractions * (np.roll(palm, -1, axis=0) - palm)[:, None, :]
+    palm_ring = palm_ring[:, :-1].reshape(-1, 3)  # outline sampled densely, to follow the distortion
+    palm_pixels = camera.project(palm_ring)
+    palm_depth = float(camera.world_to_camera(palm).mean(axis=0)[2])
+    triangles = keypoints3d[_PALM_FAN]
+    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]).sum(axis=0)
+    view = camera.center - palm.mean(axis=0)
+    cosine = abs(float(normals @ view)) / max(float(np.linalg.norm(normals) * np.linalg.norm(view)), 1e-12)
+    return _Palm(palm_pixels, palm_depth, cosine)
+
+
+def _draw_capsule(image: np.ndarray, pixels: np.ndarray, radius_px: float, factor: float) -> None:
+    """Draw one capsule through ``pixels`` (S, 2) into ``image``: a shaded body and a lighter core."""
+    thickness = max(1, round(2 * radius_px))
+    cv2.polylines(image, [_fixed(pixels)], False, _shade(0.82 * factor), thickness, cv2.LINE_AA, _SHIFT)
+    for end in (0, -1):
+        cv2.circle(
+            image,
+            tuple(_fixed(pixels[end])[0, 0]),
+            round(radius_px * (1 << _SHIFT)),
+            _shade(0.82 * factor),
+            -1,
+            cv2.LINE_AA,
+            _SHIFT,
+        )
+    core = max(1, round(0.9 * radius_px))
+    core_pixels = pixels + 0.35 * radius_px * _LIGHT_DIRECTION_PX
+    cv2.polylines(image, [_fixed(core_pixels)], False, _shade(1.0 * factor), core, cv2.LINE_AA, _SHIFT)
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 60) -> bytes:
