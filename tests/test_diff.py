@@ -636,7 +636,7 @@ def test_vectorised_and_leaf_walks_agree(tmp_path: Path, monkeypatch: pytest.Mon
                 writer.write_json("/v", "mvcap.V", ANY_SCHEMA,
                                   {"frame": frame, **{f"l{kind}": random_list(kind) for kind in range(3)}}, frame)
     fast = topic(diff_files(tmp_path / "a.mcap", tmp_path / "b.mcap", atol=0.5), "/v")
-    monkeypatch.setattr("mvcap.pipeline.diff._ARRAY_MIN_LENGTH", 10**9)
+    monkeypatch.setattr("mvcap.pipeline.diff.comparison._ARRAY_MIN_LENGTH", 10**9)
     slow = topic(diff_files(tmp_path / "a.mcap", tmp_path / "b.mcap", atol=0.5), "/v")
     fields = ("leaves_compared", "max_abs_diff", "median_abs_diff", "leaves_over_atol", "differing_keys",
               "null_vs_value", "missing_fields", "value_mismatches")
