@@ -208,8 +208,19 @@ class _PoseSpace:
 
 @dataclass(eq=False)
 class _ViewTally:
-    """Views so far: per camera (C,), per camera pair (C, C), corner coverage per camera (C, rows, cols),
-    and the targets (camera or pair) no pose can serve."""
+    """The views of the poses so far, which steer the choice of the next target.
+
+    Attributes
+    ----------
+    view_counts : array of int, shape (C,)
+        Poses each camera sees.
+    pair_counts : array of int, shape (C, C)
+        Poses each pair of cameras shares.
+    coverage : array of int, shape (C, rows, cols)
+        Visible corners per cell of each camera's image grid (``_COVERAGE_GRID``).
+    infeasible : set of tuple of int
+        Targets (a camera or a pair) no pose can serve.
+    """
 
     view_counts: np.ndarray
     pair_counts: np.ndarray

@@ -202,8 +202,19 @@ def _session_metadata(
 
 @dataclass(frozen=True, eq=False)
 class _Truth:
-    """The ground truth of every frame: nominal times (F,) int64, keypoints (F, 21, 3), palm rotations
-    (F, 3, 3) and translations (F, 3), joint angles (F, 20)."""
+    """The ground truth of every frame, written with the nominal frame time.
+
+    Attributes
+    ----------
+    frame_times : array of int64, shape (F,)
+        Nominal frame times (ns since the Unix epoch).
+    keypoints3d : array, shape (F, 21, 3)
+        World keypoints (m).
+    rotations, translations : array, shapes (F, 3, 3) and (F, 3)
+        Palm-to-world pose.
+    joints : array, shape (F, 20)
+        Joint angles (radians).
+    """
 
     frame_times: np.ndarray
     keypoints3d: np.ndarray

@@ -163,8 +163,10 @@ class _TopicComparison:
         stack: list[tuple[tuple | None, Any, Any]],
         arrays: list[tuple[tuple | None, _NumericBlock, _NumericBlock, np.ndarray]],
     ) -> int:
-        """Two lists: compared as numeric blocks when both are (null mismatches returned), else their items
-        are pushed onto the walk's ``stack`` (0 returned)."""
+        """Two lists of the walk: compared as numeric blocks when both are, else their items go on ``stack``.
+
+        Returns the null mismatches of the blocks (0 when the items were pushed instead).
+        """
         if len(x) == len(y) and len(x) >= _ARRAY_MIN_LENGTH:
             x_block = _numeric_block(x)
             y_block = _numeric_block(y) if x_block is not None else None
