@@ -18,7 +18,7 @@ Methods, each started from the same intrinsics, (a) the true ones or (b) a per-c
   the true ones only), ``anipose +intr`` = its default, which refines one focal length and k1 per camera and
   sets the other distortion coefficients to zero (its camera model);
 - and each tool on its own from the detections alone: ``mvcap own`` = mvcap's intrinsic calibration
-  (:func:`mvcap.calibration.calibrate.calibrate_intrinsics`, the stage
+  (:func:`mvcap.calibration.intrinsics.calibrate_intrinsics`, the stage
   :func:`mvcap.calibration.calibrate.calibrate_boards` runs on
   its detections) then ``calibrate_extrinsics(refine_intrinsics=True)``; ``anipose own`` =
   ``calibrate_rows(init_intrinsics=True)`` (``cv2.initCameraMatrix2D``, zero distortion) with its defaults.
@@ -62,8 +62,10 @@ from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
 from mvcap.calibration.board import SAMPLE_BOARD, Board
-from mvcap.calibration.bundle import BoardObservation, calibrate_extrinsics
-from mvcap.calibration.calibrate import ViewDetection, calibrate_intrinsics, view_problem
+from mvcap.calibration.bundle import calibrate_extrinsics
+from mvcap.calibration.graph import BoardObservation
+from mvcap.calibration.intrinsics import calibrate_intrinsics
+from mvcap.calibration.views import ViewDetection, view_problem
 from mvcap.errors import MvcapError
 from mvcap.formats.rig_io import load_rig
 from mvcap.geometry.camera import Camera, Rig
@@ -75,7 +77,7 @@ from _report import machine, table, update_section
 REPO = Path(__file__).resolve().parents[1]
 PEERS_DOC = "benchmarks/peers.md"
 
-# A view needs this many corners to count as a detection (mvcap.calibration.calibrate.view_problem's minimum).
+# A view needs this many corners to count as a detection (mvcap.calibration.views.view_problem's minimum).
 MIN_VIEW_CORNERS = 6
 # Gross outliers land this far (pixels, uniform) from the true corner, in a random direction: a
 # misread corner id or a corner snapped to a marker edge is off by a fraction of a square to a square.
@@ -243,7 +245,7 @@ def _quiet_logs() -> Iterator[None]:
 def opencv_intrinsics(board: Board, views: Sequence[View], camera: Camera) -> Camera:
     """Per-camera ``cv2.calibrateCamera`` on the camera's views (k3 fixed at zero): the shared start (b).
 
-    Views that :func:`mvcap.calibration.calibrate.view_problem` finds unusable (corners on one line, board tiny in the
+    Views that :func:`mvcap.calibration.views.view_problem` finds unusable (corners on one line, board tiny in the
     image) are left out: their homography, which OpenCV's closed-form start needs, does not exist.
 
     Returns
@@ -579,7 +581,7 @@ WHY = (
     "pays: refining 8 intrinsics per camera from these few poses multiplies "
     "its pose error several times over the fixed-intrinsics case (uncertainty in the data, chiefly the principal "
     "points, not a convergence failure: starting from the true intrinsics does not help), and its own intrinsic "
-    "stage (`mvcap.calibration.calibrate.calibrate_intrinsics`, with its k3 hold-out check) is the slowest part of "
+    "stage (`mvcap.calibration.intrinsics.calibrate_intrinsics`, with its k3 hold-out check) is the slowest part of "
     "`mvcap own`."
 )
 

@@ -17,15 +17,8 @@ import numpy as np
 import pytest
 
 from mvcap.calibration.board import SAMPLE_BOARD, Board, detect_corners, load_board
-from mvcap.calibration.bundle import (
-    BoardObservation,
-    BundleError,
-    CalibrationGraphError,
-    ExtrinsicResult,
-    calibrate_extrinsics,
-    camera_graph,
-    loss_weights,
-)
+from mvcap.calibration.bundle import ExtrinsicResult, calibrate_extrinsics, loss_weights
+from mvcap.calibration.graph import BoardObservation, BundleError, CalibrationGraphError, camera_graph
 from mvcap.formats.rig_io import load_rig
 from mvcap.geometry.camera import Camera, Rig
 from mvcap.sim.boards import sample_board_poses, true_corner_pixels, visible_corners

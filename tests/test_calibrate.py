@@ -19,23 +19,13 @@ import pytest
 import yaml
 
 from mvcap.calibration.board import Board, BoardError, save_board
-from mvcap.calibration.calibrate import (
-    BOARD_SCENE_TOPIC,
-    REPORT_TOPIC,
-    CalibrationInputError,
-    CameraInput,
-    ViewDetection,
-    board_from_cli,
-    board_symmetries,
-    calibrate_boards,
-    calibrate_intrinsics,
-    choose_holdout,
-    detect_board,
-    metric_check,
-    output_paths,
-    resolve_symmetric_orderings,
-    select_frames,
-)
+from mvcap.calibration.calibrate import board_from_cli, calibrate_boards, output_paths
+from mvcap.calibration.calibration_mcap import BOARD_SCENE_TOPIC, REPORT_TOPIC
+from mvcap.calibration.inputs import CalibrationInputError, CameraInput, select_frames
+from mvcap.calibration.intrinsics import calibrate_intrinsics
+from mvcap.calibration.metric import choose_holdout, metric_check
+from mvcap.calibration.symmetry import board_symmetries, resolve_symmetric_orderings
+from mvcap.calibration.views import ViewDetection, detect_board
 from mvcap.errors import MvcapError
 from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import load_anipose, load_rig
@@ -707,7 +697,8 @@ def test_bad_output_and_intrinsics(plain_set: tuple[Path, Rig], tmp_path: Path) 
 def test_a_view_without_a_fittable_pose_is_rejected_not_fatal() -> None:
     """One degenerate view (all corners at one pixel, so no pose) must not sink the camera's intrinsics."""
     from mvcap.calibration.board import SAMPLE_BOARD
-    from mvcap.calibration.calibrate import ViewDetection, calibrate_intrinsics
+    from mvcap.calibration.intrinsics import calibrate_intrinsics
+    from mvcap.calibration.views import ViewDetection
     from mvcap.formats.rig_io import load_rig
     from mvcap.sim.boards import sample_board_poses
 

@@ -40,6 +40,7 @@ __all__ = [
     "BoardError",
     "aruco_dictionary_names",
     "board_from_dict",
+    "describe_board",
     "detect_corners",
     "load_board",
     "save_board",
@@ -416,3 +417,17 @@ def save_board(board: Board, path: str | Path) -> None:
     """Write ``board`` as ``board.yaml``, atomically."""
     text = yaml.safe_dump(board.to_dict(), sort_keys=False, default_flow_style=None)
     atomic_write_text(Path(path), "# calibration board; lengths in metres (see docs/boards.md)\n" + text)
+
+
+def describe_board(board: Board) -> str:
+    """A one-line description of a board, e.g. ``charuco 5x7 squares of 40 mm, DICT_4X4_50 markers of 28 mm``."""
+    square_mm = f"{board.square_length * 1000:g} mm"
+    if board.type == "charuco":
+        assert board.squares is not None and board.marker_length is not None
+        legacy = ", legacy pattern" if board.legacy_pattern else ""
+        return (
+            f"charuco {board.squares[0]}x{board.squares[1]} squares of {square_mm}, {board.dictionary} markers "
+            f"of {board.marker_length * 1000:g} mm{legacy}"
+        )
+    assert board.inner_corners is not None
+    return f"chessboard {board.inner_corners[0]}x{board.inner_corners[1]} inner corners, squares of {square_mm}"

@@ -1,19 +1,13 @@
-"""Multi-camera extrinsic calibration from planar-board views: camera graph, initialisation, bundle adjustment.
+"""Multi-camera extrinsic calibration from planar-board views: the sparse bundle adjustment and the world frame.
 
 The cameras' intrinsics come from elsewhere (per-camera ``cv2.calibrateCamera``); this module finds
 where the cameras are. :func:`calibrate_extrinsics` runs four steps:
 
-1. **Board pose in each view.** IPPE (the closed form for planar targets) on the corners undistorted
-   with :meth:`mvcap.geometry.camera.Camera.undistort_points`, refined by Levenberg-Marquardt; corners far off
-   the fit are trimmed and the fit repeated. Views with too few corners, corners on one line, or a
-   large residual are rejected and counted.
-2. **Camera graph.** Two cameras are linked by the frames in which both see the board. A maximum
-   spanning tree (Prim's algorithm from the best-connected camera) keeps the links with most shared
-   views. Along each tree edge the relative pose is a robust average over the shared frames of
-   ``T_child<-board @ inv(T_parent<-board)``: the medoid rotation picks the inliers (angle to it),
-   whose chordal L2 mean is the rotation; the translation is their median. Composing along the tree
-   places every camera. Each view of a frame proposes a board pose; the proposal that best explains
-   all the frame's views starts the adjustment (a view with a wrong pose cannot seed its frame).
+1. **Board pose in each view**: IPPE on the undistorted corners, refined by Levenberg-Marquardt, far-off
+   corners trimmed; unusable views are rejected and counted.
+2. **Camera graph and initial poses**: a maximum spanning tree of the cameras linked by shared views, robust
+   relative poses along it, and the board-pose proposal per frame that best explains the frame's views.
+   Steps 1 and 2 are :func:`mvcap.calibration.graph.initial_extrinsics`.
 3. **Bundle adjustment.** :func:`scipy.optimize.least_squares` (trust-region reflective, robust loss,
    ``x_scale="jac"``) over the camera poses (the first camera is fixed: it is the world frame while
    solving), the board poses and optionally the intrinsics. Rotations are Rodrigues vectors; the
@@ -26,7 +20,10 @@ where the cameras are. :func:`calibrate_extrinsics` runs four steps:
 
 Chessboard corners are ordered only up to a half turn of the board; step 2 resolves the order of
 every view against the others (the relative pose that most frames agree with), so chessboards work
-like ChArUco boards as long as each camera shares views with the others.
+like ChArUco boards as long as each camera shares views with the others. The observations
+(:class:`~mvcap.calibration.graph.BoardObservation`), the camera graph and the errors
+(:class:`~mvcap.calibration.graph.BundleError`, :class:`~mvcap.calibration.graph.CalibrationGraphError`) are
+defined in :mod:`mvcap.calibration.graph`.
 
 Everything is deterministic: cameras keep the order of the ``intrinsics`` mapping, frames are
 sorted, ties are broken by that order and no random numbers are drawn, so the same input gives the
@@ -48,26 +45,28 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
 from mvcap.calibration.board import Board
-from mvcap.errors import MvcapError
+from mvcap.calibration.graph import (
+    BoardObservation,
+    BundleError,
+    CalibrationGraphError,
+    CameraGraph,
+    InitialExtrinsics,
+    _invert,
+    _transform,
+    initial_extrinsics,
+)
 from mvcap.geometry.camera import Camera, Rig
-from mvcap.geometry.rigid import nearest_rotation
 
 __all__ = [
     "LOSSES",
-    "BoardObservation",
-    "BundleError",
-    "CalibrationGraphError",
-    "CameraGraph",
     "ExtrinsicResult",
     "calibrate_extrinsics",
-    "camera_graph",
     "loss_weights",
 ]
 
@@ -79,169 +78,10 @@ LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 # A corner whose error the robust loss weights below this counts as an outlier (and is dropped from
 # the final least-squares solve).
 _OUTLIER_WEIGHT = 0.5
-# Board-pose fits: corners further off than max(_TRIM_FACTOR x median, _TRIM_MIN_PX) are trimmed ...
-_TRIM_FACTOR = 5.0
-_TRIM_MIN_PX = 2.0
-# ... and a view whose remaining corners still have an RMS above this is rejected (wrong detection or
-# intrinsics that do not fit the lens).
-_MAX_VIEW_RMS_PX = 5.0
-# Corners closer to one line than this fraction of a square (RMS distance) give no usable pose.
-_MIN_SPREAD_SQUARES = 0.25
-# Relative-pose averaging: samples further than max(_ANGLE_FACTOR x median, _MIN_ANGLE_DEG) from the
-# medoid rotation are outliers.
-_ANGLE_FACTOR = 4.0
-_MIN_ANGLE_DEG = 1.0
-# Chessboard half-turn resolution: a frame agrees with a candidate relative rotation within this.
-_AGREE_ANGLE_DEG = 10.0
-# Board-pose proposals: a corner's reprojection error counts at most this much.
-_PROPOSAL_CAP_PX = 20.0
 # Depth below which a projected point is clamped (keeps residuals finite during the solve).
 _MIN_DEPTH_M = 1e-6
 # Intrinsic parameter vector of one camera: fx fy cx cy k1 k2 p1 p2 k3 k4 k5 k6.
 _N_INTRINSICS = 12
-_FOCAL_CENTER = slice(0, 4)
-
-
-class BundleError(MvcapError, ValueError):
-    """Invalid input to the extrinsic calibration (observation, option); the message is one line."""
-
-
-class CalibrationGraphError(BundleError):
-    """The board views do not link the cameras (a camera shares no view, the graph is disconnected, too few views)."""
-
-
-# --------------------------------------------------------------------------------------------------
-# Inputs and outputs
-
-
-@dataclass(frozen=True, eq=False)
-class BoardObservation:
-    """The board corners one camera detected in one frame.
-
-    Parameters
-    ----------
-    camera : str
-        Camera name.
-    frame : int
-        Frame index: the same number across cameras means the same instant (the same board pose).
-    ids : array of int, shape (M,)
-        Corner ids, rows of :meth:`mvcap.calibration.board.Board.object_points`, unique.
-    pixels : array, shape (M, 2)
-        Detected corners in pixels of the distorted (recorded) image.
-
-    Raises
-    ------
-    BundleError
-        Shapes do not match, ids repeat or are negative, or pixels are not finite.
-    """
-
-    camera: str
-    frame: int
-    ids: np.ndarray
-    pixels: np.ndarray
-
-    def __post_init__(self) -> None:
-        what = f"board observation (camera {self.camera!r}, frame {self.frame!r})"
-        if isinstance(self.frame, bool) or not isinstance(self.frame, int | np.integer):
-            raise BundleError(f"{what}: frame must be an integer")
-        ids = np.asarray(self.ids)
-        pixels = np.asarray(self.pixels, dtype=np.float64)
-        if ids.ndim != 1 or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
-            raise BundleError(f"{what}: ids must be a 1-D array of integers, got shape {ids.shape} {ids.dtype}")
-        if pixels.shape != (ids.size, 2):
-            raise BundleError(f"{what}: pixels must have shape ({ids.size}, 2) to match ids, got {pixels.shape}")
-        if ids.size and (ids.min() < 0 or np.unique(ids).size != ids.size):
-            raise BundleError(f"{what}: corner ids must be unique and non-negative")
-        if not np.all(np.isfinite(pixels)):
-            raise BundleError(f"{what}: pixels contain NaN or infinity")
-        ids = np.array(ids, dtype=np.int64)
-        pixels = np.array(pixels, dtype=np.float64, order="C")
-        ids.setflags(write=False)
-        pixels.setflags(write=False)
-        object.__setattr__(self, "frame", int(self.frame))
-        object.__setattr__(self, "ids", ids)
-        object.__setattr__(self, "pixels", pixels)
-
-
-@dataclass
-class CameraGraph:
-    """Which cameras share board views, and the spanning tree used to place them.
-
-    Attributes
-    ----------
-    cameras : list of str
-        All cameras, in the caller's order.
-    shared_frames : dict
-        ``(a, b) -> n``: number of frames in which both cameras see the board (with at least
-        ``min_corners`` corners each). Only pairs with ``n >= 1``; ``a`` comes before ``b`` in ``cameras``.
-    tree : list of tuple of str
-        Spanning-tree edges ``(parent, child)`` in the order they were added (Prim's algorithm from
-        the best-connected camera, always taking the edge with most shared views; on a disconnected
-        graph, one tree per component).
-    components : list of list of str
-        Connected components, each in ``cameras`` order, ordered by their first camera.
-    views : dict
-        ``camera -> n``: frames in which the camera sees the board (with at least ``min_corners`` corners).
-    """
-
-    cameras: list[str]
-    shared_frames: dict[tuple[str, str], int]
-    tree: list[tuple[str, str]]
-    components: list[list[str]]
-    views: dict[str, int] = field(default_factory=dict)
-
-    def shared(self, a: str, b: str) -> int:
-        """Number of frames both ``a`` and ``b`` see, in either argument order."""
-        return self.shared_frames.get((a, b), self.shared_frames.get((b, a), 0))
-
-    @property
-    def connected(self) -> bool:
-        return len(self.components) == 1
-
-    def describe(self) -> str:
-        """Human-readable summary: one line per tree edge, e.g. ``cam1 <- cam0 (12 shared views)``."""
-        lines = []
-        if self.tree:
-            root = self.tree[0][0]
-            lines.append(f"{root}: tree root ({self.views.get(root, 0)} board views)")
-        for parent, child in self.tree:
-            lines.append(f"{child} <- {parent} ({self.shared(parent, child)} shared views)")
-        if len(self.components) > 1:
-            groups = " | ".join(", ".join(component) for component in self.components)
-            lines.append(f"not connected: {len(self.components)} groups share no board view: {groups}")
-        return "\n".join(lines)
-
-    def check(self) -> None:
-        """Raise :class:`CalibrationGraphError` unless the board views link all cameras.
-
-        The message names the camera(s) or groups and says which views to record.
-        """
-        if self.connected:
-            return
-        isolated = [component[0] for component in self.components if len(component) == 1]
-        if isolated:
-            unseen = [name for name in isolated if self.views.get(name, 0) == 0]
-            if len(isolated) == 1:
-                name = isolated[0]
-                seen = (
-                    "sees the board in no frame"
-                    if name in unseen
-                    else f"sees the board in {self.views[name]} frames but shares none with another camera"
-                )
-                raise CalibrationGraphError(
-                    f"camera {name} shares no board view with any other camera ({name} {seen}): record frames "
-                    f"where {name} and a neighbour both see the board"
-                )
-            names = ", ".join(isolated)
-            raise CalibrationGraphError(
-                f"cameras {names} share no board view with any other camera: record frames where each of them "
-                "and a neighbour both see the board"
-            )
-        groups = " | ".join("[" + ", ".join(component) + "]" for component in self.components)
-        raise CalibrationGraphError(
-            f"the cameras form {len(self.components)} groups that share no board view: {groups}; record frames "
-            "where a camera of one group and a camera of another both see the board"
-        )
 
 
 @dataclass
@@ -283,45 +123,6 @@ class ExtrinsicResult:
     cost_initial: float
     cost_final: float
     rejected_views: dict[tuple[str, int], str] = field(default_factory=dict)
-
-
-# --------------------------------------------------------------------------------------------------
-# Small geometry helpers
-
-
-def _transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """Homogeneous transforms from rotations (..., 3, 3) and translations (..., 3): shape (..., 4, 4)."""
-    out = np.zeros((*rotation.shape[:-2], 4, 4))
-    out[..., :3, :3] = rotation
-    out[..., :3, 3] = translation
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _invert(transform: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms, shape (..., 4, 4)."""
-    rotation_t = np.swapaxes(transform[..., :3, :3], -1, -2)
-    return _transform(rotation_t, -np.einsum("...ij,...j->...i", rotation_t, transform[..., :3, 3]))
-
-
-def _rotation_angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angles between rotations ``a`` (..., 3, 3) and ``b`` (..., 3, 3), degrees, shape (...)."""
-    cosine = (np.einsum("...ij,...ij->...", a, b) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-
-
-
-
-def _half_turn(board: Board) -> np.ndarray:
-    """Board->board transform of a half turn about the corner grid's centre, shape (4, 4).
-
-    Corner ``N - 1 - i`` of :meth:`Board.object_points` is this transform applied to corner ``i``
-    (row-major order reversed), which is the ambiguity of chessboard detections.
-    """
-    points = board.object_points()
-    center = (points[0] + points[-1]) / 2
-    rotation = np.diag([-1.0, -1.0, 1.0])
-    return _transform(rotation, center - rotation @ center)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -369,277 +170,6 @@ def loss_weights(errors_px: np.ndarray, loss: str, f_scale_px: float) -> np.ndar
     if loss == "arctan":
         return 1.0 / (1.0 + z * z)
     raise BundleError(f"loss must be one of {', '.join(LOSSES)}, got {loss!r}")
-
-
-# --------------------------------------------------------------------------------------------------
-# Step 1: board pose in each view
-
-
-@dataclass(frozen=True)
-class _ViewPose:
-    """Board->camera pose of one accepted view and its fit."""
-
-    board_to_camera: np.ndarray  # (4, 4)
-    inliers: int
-    rms_px: float
-
-
-def _fit_view(
-    camera: Camera, object_points: np.ndarray, pixels: np.ndarray, square_length: float, min_corners: int
-) -> _ViewPose | str:
-    """Board pose from one view by IPPE + LM with trimming; a rejection reason when it is unusable.
-
-    ``object_points`` (M, 3) board-frame corners, ``pixels`` (M, 2) their detections.
-    """
-    if len(pixels) < min_corners:
-        return f"{len(pixels)} corners (fewer than {min_corners})"
-    planar = object_points[:, :2] - object_points[:, :2].mean(axis=0)
-    spread = np.linalg.svd(planar, compute_uv=False)[-1] / math.sqrt(len(planar))
-    if spread < _MIN_SPREAD_SQUARES * square_length:
-        return "corners (nearly) on one line"
-    normalized = camera.undistort_points(pixels)
-    if not np.all(np.isfinite(normalized)):
-        return "corners outside the lens model's range"
-    keep = np.ones(len(pixels), dtype=bool)
-    identity = np.eye(3)
-    rms = math.inf
-    for _ in range(3):
-        if keep.sum() < max(min_corners, 4):
-            return f"only {keep.sum()} corners fit one board pose"
-        obj = np.ascontiguousarray(object_points[keep])
-        img = np.ascontiguousarray(normalized[keep])
-        ok, rvec, tvec = cv2.solvePnP(obj, img, identity, None, flags=cv2.SOLVEPNP_IPPE)
-        if not ok:
-            return "no board pose fits the corners"
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, identity, None, rvec, tvec)
-        rotation = cv2.Rodrigues(rvec)[0]
-        in_camera = object_points @ rotation.T + tvec.ravel()
-        if np.any(in_camera[:, 2] <= 0):
-            return "board pose puts corners behind the camera"
-        predicted = camera.normalized_to_pixels(in_camera[:, :2] / in_camera[:, 2:])
-        errors = np.linalg.norm(predicted - pixels, axis=1)
-        threshold = max(_TRIM_FACTOR * float(np.median(errors[keep])), _TRIM_MIN_PX)
-        new_keep = errors <= threshold
-        rms = float(np.sqrt(np.mean(errors[new_keep] ** 2))) if new_keep.any() else math.inf
-        if np.array_equal(new_keep, keep):
-            break
-        keep = new_keep
-    if keep.sum() < min_corners:
-        return f"only {keep.sum()} corners fit one board pose"
-    if rms > _MAX_VIEW_RMS_PX:
-        return f"board pose fit RMS {rms:.2f} px (over {_MAX_VIEW_RMS_PX:g} px)"
-    return _ViewPose(_transform(rotation, tvec.ravel()), int(keep.sum()), rms)
-
-
-# --------------------------------------------------------------------------------------------------
-# Step 2: camera graph and initial poses
-
-
-def _usable_counts(observations: Sequence[BoardObservation], min_corners: int) -> dict[tuple[str, int], int]:
-    return {(obs.camera, obs.frame): obs.ids.size for obs in observations if obs.ids.size >= min_corners}
-
-
-def _graph_from_views(views: Mapping[str, set[int]], cameras: Sequence[str]) -> CameraGraph:
-    names = list(cameras)
-    weights = np.zeros((len(names), len(names)), dtype=np.int64)
-    shared: dict[tuple[str, str], int] = {}
-    for i, a in enumerate(names):
-        for j in range(i + 1, len(names)):
-            b = names[j]
-            count = len(views.get(a, set()) & views.get(b, set()))
-            weights[i, j] = weights[j, i] = count
-            if count:
-                shared[(a, b)] = count
-    components: list[list[str]] = []
-    tree: list[tuple[str, str]] = []
-    unplaced = set(range(len(names)))
-    degree = weights.sum(axis=1)
-    while unplaced:
-        # Root: the best-connected camera left (most shared views in total; earliest on ties).
-        root = min(unplaced, key=lambda k: (-degree[k], k))
-        placed = [root]
-        unplaced.discard(root)
-        while True:
-            best: tuple[int, int, int] | None = None
-            for parent in placed:
-                for child in sorted(unplaced):
-                    weight = int(weights[parent, child])
-                    if weight and (best is None or weight > best[0]):
-                        best = (weight, parent, child)
-            if best is None:
-                break
-            tree.append((names[best[1]], names[best[2]]))
-            placed.append(best[2])
-            unplaced.discard(best[2])
-        components.append(sorted(placed))
-    components.sort(key=lambda component: component[0])
-    return CameraGraph(
-        cameras=names,
-        shared_frames=shared,
-        tree=tree,
-        components=[[names[k] for k in component] for component in components],
-        views={name: len(views.get(name, set())) for name in names},
-    )
-
-
-def camera_graph(observations: Sequence[BoardObservation], cameras: Sequence[str], min_corners: int = 6) -> CameraGraph:
-    """The graph of cameras linked by shared board views, and its maximum spanning tree.
-
-    Parameters
-    ----------
-    observations : sequence of BoardObservation
-        Board detections; views with fewer than ``min_corners`` corners do not count.
-    cameras : sequence of str
-        All camera names (a camera without any view is an isolated node).
-    min_corners : int
-        Corners a view needs to count.
-
-    Returns
-    -------
-    CameraGraph
-        Edge weights are the numbers of frames both cameras see. Call :meth:`CameraGraph.check` to
-        raise a :class:`CalibrationGraphError` when the cameras are not all linked.
-    """
-    names = list(cameras)
-    if len(set(names)) != len(names):
-        raise BundleError(f"camera names must be unique, got {names}")
-    known = set(names)
-    views: dict[str, set[int]] = {name: set() for name in names}
-    for camera, frame in _usable_counts(observations, min_corners):
-        if camera not in known:
-            raise BundleError(f"board observation of camera {camera!r}, which is not one of {', '.join(names)}")
-        views[camera].add(frame)
-    return _graph_from_views(views, names)
-
-
-def _average_relative_pose(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Robust mean of relative poses (n, 4, 4): (4, 4) pose and the inlier mask (n,).
-
-    The medoid rotation (least total angle to the others) selects the inliers; their chordal L2
-    mean is the rotation and the component-wise median of their translations is the translation.
-    """
-    rotations = samples[:, :3, :3]
-    angles = _rotation_angles_deg(rotations[:, None], rotations[None, :])
-    medoid = int(np.argmin(angles.sum(axis=1)))
-    to_medoid = angles[medoid]
-    inliers = to_medoid <= max(_ANGLE_FACTOR * float(np.median(to_medoid)), _MIN_ANGLE_DEG)
-    rotation = nearest_rotation(rotations[inliers].sum(axis=0))
-    translation = np.median(samples[inliers, :3, 3], axis=0)
-    return _transform(rotation, translation), inliers
-
-
-def _choose_half_turns(parent_poses: np.ndarray, child_poses: np.ndarray, half_turn: np.ndarray) -> np.ndarray:
-    """For each shared frame, whether the child's view must be turned by half a board turn (n,) bool.
-
-    Candidates ``T_child @ H^k @ inv(T_parent)`` for k = 0, 1; the candidate rotation that most
-    frames agree with (within ``_AGREE_ANGLE_DEG`` with their better choice) wins, the earliest on ties.
-    """
-    inverse_parent = _invert(parent_poses)
-    candidates = np.stack([child_poses @ inverse_parent, child_poses @ half_turn @ inverse_parent], axis=1)
-    flat = candidates.reshape(-1, 4, 4)[:, :3, :3]
-    angles = _rotation_angles_deg(flat[:, None, None], candidates[None, :, :, :3, :3])  # (2n, n, 2)
-    support = (angles.min(axis=2) <= _AGREE_ANGLE_DEG).sum(axis=1)
-    best = int(np.argmax(support))
-    return np.argmin(angles[best], axis=1).astype(bool)
-
-
-def _view_frames(view_poses: Mapping[tuple[str, int], np.ndarray]) -> dict[str, set[int]]:
-    frames: dict[str, set[int]] = {}
-    for camera, frame in view_poses:
-        frames.setdefault(camera, set()).add(frame)
-    return frames
-
-
-def _initial_camera_poses(
-    graph: CameraGraph, view_poses: Mapping[tuple[str, int], np.ndarray], half_turn: np.ndarray | None = None
-) -> dict[str, np.ndarray]:
-    """Camera poses ``T_camera<-root`` (4, 4) composed along the spanning tree (one connected graph).
-
-    With ``half_turn`` (chessboards), each shared frame's child view is first turned or not to agree
-    with the relative pose most frames support (:func:`_choose_half_turns`).
-    """
-    frames = _view_frames(view_poses)
-    root = graph.tree[0][0] if graph.tree else graph.cameras[0]
-    poses = {root: np.eye(4)}
-    for parent, child in graph.tree:
-        shared = sorted(frames[parent] & frames[child])
-        parent_views = np.stack([view_poses[(parent, f)] for f in shared])
-        child_views = np.stack([view_poses[(child, f)] for f in shared])
-        if half_turn is not None:
-            turns = _choose_half_turns(parent_views, child_views, half_turn)
-            child_views = np.where(turns[:, None, None], child_views @ half_turn, child_views)
-        relative, inliers = _average_relative_pose(child_views @ _invert(parent_views))
-        log.debug("%s <- %s: %d of %d shared frames agree", child, parent, int(inliers.sum()), len(shared))
-        poses[child] = relative @ poses[parent]
-    return poses
-
-
-def _best_view(cameras: Sequence[str], frame: int, view_quality: Mapping[tuple[str, int], tuple[int, float]]) -> str:
-    """The camera whose view of ``frame`` has most corners (nearest board on ties, then earliest)."""
-    return min(cameras, key=lambda c: (-view_quality[(c, frame)][0], view_quality[(c, frame)][1]))
-
-
-def _resolve_half_turns(
-    graph: CameraGraph,
-    view_poses: dict[tuple[str, int], np.ndarray],
-    view_quality: Mapping[tuple[str, int], tuple[int, float]],
-    half_turn: np.ndarray,
-) -> set[tuple[str, int]]:
-    """Chessboards: the views whose corner order must be reversed to agree with the other views.
-
-    Cameras are placed along the tree with per-edge consensus on the half turns; then in every frame
-    each view is compared with the board pose of the frame's best view and turned if that agrees
-    better. ``view_poses`` of the turned views are updated in place.
-    """
-    camera_poses = _initial_camera_poses(graph, view_poses, half_turn)
-    by_frame: dict[int, list[str]] = {}
-    for camera, frame in view_poses:
-        by_frame.setdefault(frame, []).append(camera)
-    turned: set[tuple[str, int]] = set()
-    for frame, cameras in sorted(by_frame.items()):
-        best = _best_view(cameras, frame, view_quality)
-        board_to_root = _invert(camera_poses[best]) @ view_poses[(best, frame)]
-        for camera in cameras:
-            if camera == best:
-                continue
-            predicted = (camera_poses[camera] @ board_to_root)[:3, :3]
-            plain = view_poses[(camera, frame)]
-            flipped = plain @ half_turn
-            if _rotation_angles_deg(predicted, flipped[:3, :3]) < _rotation_angles_deg(predicted, plain[:3, :3]):
-                view_poses[(camera, frame)] = flipped
-                turned.add((camera, frame))
-    return turned
-
-
-def _initial_board_pose(
-    views: Sequence[tuple[Camera, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-) -> np.ndarray:
-    """Board->world pose (4, 4) of one frame from its views, best view first.
-
-    Each view is ``(camera, T_camera<-world, T_camera<-board, corners (M, 3), pixels (M, 2))``. Every
-    view proposes ``inv(T_camera<-world) @ T_camera<-board``; the proposal with the smallest mean
-    reprojection error over all the frame's views (each corner's error capped at
-    ``_PROPOSAL_CAP_PX``, so one bad view cannot dominate) wins, the best view on ties. A view whose
-    own pose went wrong (the planar two-fold ambiguity, a bad detection) thus does not seed the frame.
-    """
-    proposals = np.stack(
-        [_invert(world_to_camera) @ board_to_camera for _, world_to_camera, board_to_camera, _, _ in views]
-    )
-    if len(views) == 1:
-        return proposals[0]
-    scores = np.zeros(len(proposals))
-    for camera, world_to_camera, _, corners, pixels in views:
-        in_camera = world_to_camera @ proposals  # (k, 4, 4) board->camera per proposal
-        points = np.einsum("kij,mj->kmi", in_camera[:, :3, :3], corners) + in_camera[:, None, :3, 3]
-        depth = points[..., 2:]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            predicted = camera.normalized_to_pixels(points[..., :2] / depth)
-        errors = np.linalg.norm(predicted - pixels, axis=-1)
-        errors = np.where(
-            (depth[..., 0] > 0) & np.isfinite(errors), np.minimum(errors, _PROPOSAL_CAP_PX), _PROPOSAL_CAP_PX
-        )
-        scores += errors.mean(axis=1)
-    return proposals[int(np.argmin(scores))]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -848,32 +378,6 @@ def _check_observations(observations: Sequence[BoardObservation], names: list[st
             )
 
 
-def _fit_views(
-    board: Board, observations: Sequence[BoardObservation], cameras: Mapping[str, Camera], min_corners: int
-) -> tuple[
-    dict[tuple[str, int], np.ndarray],
-    dict[tuple[str, int], tuple[int, float]],
-    dict[tuple[str, int], BoardObservation],
-    dict[tuple[str, int], str],
-]:
-    """Board pose of every view: poses ``T_camera<-board`` (4, 4), quality (corners, depth), accepted, rejected."""
-    object_points = board.object_points()
-    view_poses: dict[tuple[str, int], np.ndarray] = {}
-    view_quality: dict[tuple[str, int], tuple[int, float]] = {}
-    accepted: dict[tuple[str, int], BoardObservation] = {}
-    rejected: dict[tuple[str, int], str] = {}
-    for obs in observations:
-        fit = _fit_view(cameras[obs.camera], object_points[obs.ids], obs.pixels, board.square_length, min_corners)
-        key = (obs.camera, obs.frame)
-        if isinstance(fit, str):
-            rejected[key] = fit
-            continue
-        view_poses[key] = fit.board_to_camera
-        view_quality[key] = (fit.inliers, float(fit.board_to_camera[2, 3]))
-        accepted[key] = obs
-    return view_poses, view_quality, accepted, rejected
-
-
 def calibrate_extrinsics(
     board: Board,
     observations: Sequence[BoardObservation],
@@ -911,7 +415,8 @@ def calibrate_extrinsics(
         Soft inlier threshold of the loss, pixels: corners with errors well above it barely pull;
         those the loss weights below one half are excluded from the final solve and counted as outliers.
     seed : int
-        Accepted for interface uniformity; the method draws no random numbers (the result does not depend on it).
+        Unused: kept for interface uniformity with the other calibration steps (the method draws no random
+        numbers, so the result does not depend on it).
     min_corners : int
         Corners a view needs to be used.
 
@@ -940,70 +445,37 @@ def calibrate_extrinsics(
     camera_index = {name: i for i, name in enumerate(names)}
     ordered = sorted(observations, key=lambda o: (camera_index[o.camera], o.frame))
 
-    # Step 1: a board pose per view.
-    view_poses, view_quality, accepted, rejected = _fit_views(board, ordered, cameras, min_corners)
-    if rejected:
-        log.info("rejected %d of %d board views", len(rejected), len(ordered))
-        for (camera, frame), reason in rejected.items():
-            log.debug("rejected view camera %s frame %d: %s", camera, frame, reason)
-
-    # Step 2: graph and initial poses.
-    views: dict[str, set[int]] = {name: set() for name in names}
-    for camera, frame in view_poses:
-        views[camera].add(frame)
-    graph = _graph_from_views(views, names)
-    if len(names) > 1:
-        graph.check()
-    elif not view_poses:
-        raise CalibrationGraphError(f"camera {names[0]} has no usable board view (at least {min_corners} corners)")
-    log.info("camera graph:\n%s", graph.describe())
-
-    turned: set[tuple[str, int]] = set()
-    if board.type == "chessboard" and len(names) > 1:
-        turned = _resolve_half_turns(graph, view_poses, view_quality, _half_turn(board))
-        if turned:
-            log.info("chessboard: %d views use the half-turned corner order", len(turned))
-    root_poses = _initial_camera_poses(graph, view_poses)
-    world_from_root = root_poses[names[0]]  # T_cam0<-root: the solve's world is the first camera
-    camera_poses = np.stack([root_poses[name] @ _invert(world_from_root) for name in names])
-    frames = sorted({frame for _, frame in view_poses})
-    frame_index = {frame: i for i, frame in enumerate(frames)}
-    # A half-turned chessboard view's corner i is corner N - 1 - i of the board frame the others use.
-    view_ids = {key: len(object_points) - 1 - obs.ids if key in turned else obs.ids for key, obs in accepted.items()}
-    board_poses = np.zeros((len(frames), 4, 4))
-    for frame in frames:
-        seeing = sorted(
-            (name for name in names if (name, frame) in view_poses),
-            key=lambda c: (-view_quality[(c, frame)][0], view_quality[(c, frame)][1], camera_index[c]),
-        )
-        views_of_frame = [
-            (
-                cameras[name],
-                camera_poses[camera_index[name]],
-                view_poses[(name, frame)],
-                object_points[view_ids[(name, frame)]],
-                accepted[(name, frame)].pixels,
-            )
-            for name in seeing
-        ]
-        board_poses[frame_index[frame]] = _initial_board_pose(views_of_frame)
+    initial = initial_extrinsics(board, ordered, cameras, min_corners)  # steps 1 and 2
+    frame_index = initial.frame_index
     if origin_frame is not None and origin_frame not in frame_index:
         raise BundleError(
             f"origin board:{origin_frame}: no accepted view of board frame {origin_frame} "
-            f"(frames with views: {frames[0]}..{frames[-1]})"
+            f"(frames with views: {initial.frames[0]}..{initial.frames[-1]})"
         )
+    problem = _problem(board, initial, cameras, refine_intrinsics)
+    x0 = problem.pack(_pose_vector(initial.camera_poses), _pose_vector(initial.board_poses), problem.intrinsics)
+    adjusted = _adjust(problem, x0, loss, f_scale_px)
+    return _extrinsic_result(problem, adjusted, initial, cameras, origin_frame, refine_intrinsics)
 
-    # Step 3: bundle adjustment.
+
+def _problem(
+    board: Board, initial: InitialExtrinsics, cameras: Mapping[str, Camera], refine_intrinsics: bool
+) -> _Problem:
+    """Step 3a: the adjustment's corners and parameters; :class:`CalibrationGraphError` with too few corners."""
+    names = list(cameras)
+    camera_index = {name: i for i, name in enumerate(names)}
+    frame_index = initial.frame_index
+    accepted = initial.accepted
     keys = sorted(accepted, key=lambda k: (camera_index[k[0]], k[1]))
-    point_ids = [view_ids[key] for key in keys]
+    point_ids = [initial.view_ids[key] for key in keys]
     problem = _Problem(
-        object_points=object_points[np.concatenate(point_ids)],
+        object_points=board.object_points()[np.concatenate(point_ids)],
         pixels=np.concatenate([accepted[key].pixels for key in keys]),
         point_view=np.repeat(np.arange(len(keys)), [accepted[key].ids.size for key in keys]),
         view_camera=np.array([camera_index[camera] for camera, _ in keys]),
         view_board=np.array([frame_index[frame] for _, frame in keys]),
         n_cameras=len(names),
-        n_boards=len(frames),
+        n_boards=len(initial.frames),
         skew=np.array([cameras[name].K[0, 1] for name in names]),
         intrinsics=np.stack([_camera_intrinsics(cameras[name]) for name in names]),
         free_intrinsics=np.stack([_free_intrinsics(cameras[name], refine_intrinsics) for name in names]),
@@ -1015,7 +487,23 @@ def calibrate_extrinsics(
             f"too few board corners: {n_residuals // 2} corners for {n_parameters} unknowns; record more views "
             "in which several cameras see the board"
         )
-    x0 = problem.pack(_pose_vector(camera_poses), _pose_vector(board_poses), problem.intrinsics)
+    return problem
+
+
+@dataclass(frozen=True, eq=False)
+class _Adjusted:
+    """The solution of the adjustment and its diagnostics."""
+
+    x: np.ndarray  # parameters
+    iterations: int
+    cost_initial: float
+    cost_final: float
+    magnitudes: np.ndarray  # (P,) reprojection error of every corner, px
+    outlier: np.ndarray  # (P,) bool: weighted below _OUTLIER_WEIGHT by the robust loss
+
+
+def _adjust(problem: _Problem, x0: np.ndarray, loss: str, f_scale_px: float) -> _Adjusted:
+    """Step 3b: the robust solve from ``x0``, then the least-squares one over the inliers (when there are outliers)."""
     all_points = np.arange(len(problem.pixels))
     errors0 = problem.project(x0) - problem.pixels
     cost_initial = _cost(errors0, loss, f_scale_px)
@@ -1032,15 +520,28 @@ def calibrate_extrinsics(
     log.info(
         "bundle adjustment: %d corners, %d unknowns, %d outliers, cost %.4g -> %.4g in %d iterations",
         len(magnitudes),
-        n_parameters,
+        problem.n_pose_parameters + int(problem.free_intrinsics.sum()),
         int(outlier.sum()),
         cost_initial,
         cost_final,
         iterations,
     )
+    return _Adjusted(x, iterations, cost_initial, cost_final, magnitudes, outlier)
 
-    # Step 4: world frame and results.
-    camera_vectors, board_vectors, refined = problem.unpack(x)
+
+def _extrinsic_result(
+    problem: _Problem,
+    adjusted: _Adjusted,
+    initial: InitialExtrinsics,
+    cameras: Mapping[str, Camera],
+    origin_frame: int | None,
+    refine_intrinsics: bool,
+) -> ExtrinsicResult:
+    """Step 4: the world frame, the rig and the per-camera and per-pair residuals."""
+    names = list(cameras)
+    frames, frame_index = initial.frames, initial.frame_index
+    magnitudes, outlier = adjusted.magnitudes, adjusted.outlier
+    camera_vectors, board_vectors, refined = problem.unpack(adjusted.x)
     camera_poses = _pose_matrix(camera_vectors)
     board_poses = _pose_matrix(board_vectors)
     if origin_frame is not None:
@@ -1070,20 +571,21 @@ def calibrate_extrinsics(
                 rms_px=rms,
             )
         )
+    camera_index = {name: i for i, name in enumerate(names)}
     pair_residuals: dict[tuple[str, str], np.ndarray] = {}
-    for a, b in graph.shared_frames:
-        both = sorted(views[a] & views[b])
+    for a, b in initial.graph.shared_frames:
+        both = sorted(initial.views[a] & initial.views[b])
         select = np.isin(point_frame, both) & np.isin(point_camera, [camera_index[a], camera_index[b]])
         pair_residuals[(a, b)] = magnitudes[select & ~outlier]
     return ExtrinsicResult(
         rig=Rig(rig_cameras),
         board_poses={frame: board_poses[frame_index[frame]] for frame in frames},
-        graph=graph,
+        graph=initial.graph,
         residuals=residuals,
         pair_residuals=pair_residuals,
         n_outliers=n_outliers,
-        iterations=iterations,
-        cost_initial=cost_initial,
-        cost_final=cost_final,
-        rejected_views=rejected,
+        iterations=adjusted.iterations,
+        cost_initial=adjusted.cost_initial,
+        cost_final=adjusted.cost_final,
+        rejected_views=initial.rejected,
     )

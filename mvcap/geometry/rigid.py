@@ -22,6 +22,7 @@ __all__ = [
     "fit_rigid",
     "fit_rigid_batch",
     "fit_rigid_triples",
+    "fit_similarity",
     "nearest_rotation",
     "observation_weights",
 ]
@@ -260,3 +261,48 @@ def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
     return u @ fix @ vt
 
 
+def fit_similarity(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares similarity transform ``target ~ s R source + t`` of one point set (Umeyama).
+
+    Minimises ``sum_i || s R x_i + t - y_i ||^2`` over scales ``s``, rotations ``R`` (det +1) and translations
+    ``t``: with centroids ``x_bar, y_bar`` and ``Sigma = (1/N) sum_i (y_i - y_bar)(x_i - x_bar)^T = U D V^T``, the
+    optimum is ``R = U S V^T`` with ``S = diag(1, 1, sign(det U det V))``, ``s = tr(D S) / sigma_x^2`` (``sigma_x^2``
+    the mean squared distance of the ``x_i`` from ``x_bar``) and ``t = y_bar - s R x_bar``.
+
+    Parameters
+    ----------
+    source : array, shape (N, 3)
+        Points to map (e.g. a model in its own units); not all on one line.
+    target : array, shape (N, 3)
+        Corresponding points.
+
+    Returns
+    -------
+    scale : float
+        ``s``.
+    rotation : array, shape (3, 3)
+        ``R``, a proper rotation even when a reflection would fit better.
+    translation : array, shape (3,)
+        ``t``.
+    residuals : array, shape (N,)
+        Distances ``|| s R (x_i - x_bar) + y_bar - y_i ||`` of the targets from the mapped source points.
+
+    Notes
+    -----
+    Unweighted and for finite points only (no NaN handling, unlike :func:`fit_rigid`). The residuals are
+    computed from the centred points, as the metric check of :mod:`mvcap.calibration.metric` always has.
+
+    References
+    ----------
+    S. Umeyama, "Least-squares estimation of transformation parameters between two point patterns", IEEE Trans.
+    PAMI 13(4):376-380, 1991 (equations 40-42).
+    """
+    source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
+    centred_source, centred_target = source - source_mean, target - target_mean
+    u, singular, vt = np.linalg.svd(centred_target.T @ centred_source / len(source))
+    signs = np.array([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt))])
+    rotation = u @ np.diag(signs) @ vt
+    scale = float(np.sum(singular * signs) / np.mean(np.sum(centred_source**2, axis=1)))
+    fitted = scale * centred_source @ rotation.T + target_mean
+    translation = target_mean - scale * rotation @ source_mean
+    return scale, rotation, translation, np.linalg.norm(fitted - target, axis=1)
