@@ -33,7 +33,8 @@ import numpy as np
 import yaml
 
 from mvcap.files import atomic_write_text, read_yaml
-from mvcap.geometry.camera import CalibrationError, Camera, Rig, _as_float_array
+from mvcap.geometry.camera import CalibrationError, Camera, Rig
+from mvcap.validate import as_float_array
 
 __all__ = [
     "UNIT_SCALES",
@@ -155,7 +156,7 @@ def load_anipose(path: str | Path, unit: str | float) -> Rig:
         if missing:
             raise CalibrationError(f"{path}: [{key}] lacks {', '.join(missing)}")
         try:
-            rvec = _as_float_array(table["rotation"], (3,), f"[{key}] rotation")
+            rvec = as_float_array(table["rotation"], (3,), f"[{key}] rotation", CalibrationError)
             cameras.append(
                 Camera(
                     name=str(table.get("name", key)),
@@ -163,7 +164,7 @@ def load_anipose(path: str | Path, unit: str | float) -> Rig:
                     K=table["matrix"],
                     dist=table["distortions"],
                     R=cv2.Rodrigues(rvec)[0],
-                    t=_as_float_array(table["translation"], (3,), f"[{key}] translation") * scale,
+                    t=as_float_array(table["translation"], (3,), f"[{key}] translation", CalibrationError) * scale,
                 )
             )
         except (CalibrationError, TypeError, ValueError) as exc:

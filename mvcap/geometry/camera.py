@@ -37,30 +37,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mvcap.errors import MvcapError
+from mvcap.geometry.errors import CalibrationError
+from mvcap.validate import as_float_array
 
 __all__ = [
     "CalibrationError",
     "Camera",
     "Rig",
 ]
-
-
-
-class CalibrationError(MvcapError, ValueError):
-    """A calibration file or value is invalid; the message names the file and the problem."""
-
-
-def _as_float_array(value: object, shape: tuple[int, ...], what: str) -> np.ndarray:
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise CalibrationError(f"{what} must be numeric, got {value!r}") from exc
-    if array.shape != shape:
-        raise CalibrationError(f"{what} must have shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise CalibrationError(f"{what} contains non-finite values")
-    return array
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,17 +82,17 @@ class Camera:
         size = tuple(int(v) for v in self.image_size)
         if len(size) != 2 or min(size) <= 0 or list(size) != list(self.image_size):
             raise CalibrationError(f"{what}: image_size must be two positive integers, got {self.image_size!r}")
-        K = _as_float_array(self.K, (3, 3), f"{what}: K")
+        K = as_float_array(self.K, (3, 3), f"{what}: K", CalibrationError)
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
             raise CalibrationError(f"{what}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
         dist = np.asarray(self.dist, dtype=np.float64).ravel()
         if dist.size not in (0, 4, 5, 8):
             raise CalibrationError(f"{what}: dist must have 4, 5 or 8 coefficients, got {dist.size}")
-        dist = _as_float_array(dist, dist.shape, f"{what}: dist")
-        R = _as_float_array(self.R, (3, 3), f"{what}: R")
+        dist = as_float_array(dist, dist.shape, f"{what}: dist", CalibrationError)
+        R = as_float_array(self.R, (3, 3), f"{what}: R", CalibrationError)
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise CalibrationError(f"{what}: R is not a rotation matrix (orthonormal, det +1)")
-        t = _as_float_array(self.t, (3,), f"{what}: t")
+        t = as_float_array(self.t, (3,), f"{what}: t", CalibrationError)
         for name, value in (("image_size", size), ("K", K), ("dist", dist), ("R", R), ("t", t)):
             if isinstance(value, np.ndarray):
                 # Own C-contiguous copies: BLAS rounds differently for other layouts, and the same camera
@@ -324,27 +308,3 @@ class Rig(Mapping[str, Camera]):
     def subset(self, names: list[str]) -> Rig:
         """The rig restricted to ``names``, in that order."""
         return Rig([self[name] for name in names])
-
-
-# --------------------------------------------------------------------------------------------------
-# mvcap YAML
-
-
-
-
-
-
-
-
-
-
-# --------------------------------------------------------------------------------------------------
-# anipose calibration.toml
-
-
-
-
-
-
-
-

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mvcap.geometry.errors import GeometryError
+
 __all__ = [
     "COLLINEAR_RTOL",
     "fit_rigid",
@@ -44,18 +46,18 @@ def observation_weights(observed: np.ndarray, weights: np.ndarray | None = None)
 
     Raises
     ------
-    ValueError
+    GeometryError
         A weight is negative (a negative weight would reward moving away from the observation).
     """
     observed = np.asarray(observed, dtype=np.float64)
     if observed.ndim < 2 or observed.shape[-1] != 3:
-        raise ValueError(f"observed points must have shape (..., N, 3), got {observed.shape}")
+        raise GeometryError(f"observed points must have shape (..., N, 3), got {observed.shape}")
     finite = np.all(np.isfinite(observed), axis=-1)
     if weights is None:
         return finite.astype(np.float64)
     weights = np.asarray(weights, dtype=np.float64)
     if np.any(weights < 0):
-        raise ValueError("weights must be non-negative")
+        raise GeometryError("weights must be non-negative")
     return np.where(finite & np.isfinite(weights), weights, 0.0)
 
 
@@ -96,7 +98,7 @@ def fit_rigid(
 
     Raises
     ------
-    ValueError
+    GeometryError
         Shapes do not match or a weight is negative.
 
     References
@@ -109,13 +111,13 @@ def fit_rigid(
     model = np.asarray(model, dtype=np.float64)
     observed = np.asarray(observed, dtype=np.float64)
     if model.ndim < 2 or model.shape[-1] != 3 or observed.ndim < 2 or observed.shape[-1] != 3:
-        raise ValueError(f"point sets must have shape (..., N, 3), got {model.shape} and {observed.shape}")
+        raise GeometryError(f"point sets must have shape (..., N, 3), got {model.shape} and {observed.shape}")
     if model.ndim == 2 and model.shape == observed.shape:
         return _fit_rigid_one(model, observed, weights)
     try:
         shape = np.broadcast_shapes(model.shape, observed.shape)
     except ValueError as exc:
-        raise ValueError(f"model points {model.shape} and observed points {observed.shape} do not match") from exc
+        raise GeometryError(f"model points {model.shape} and observed points {observed.shape} do not match") from exc
     finite = np.all(np.isfinite(model), axis=-1)
     weights = observation_weights(observed, weights) * finite
     weights = np.broadcast_to(weights, shape[:-1])
@@ -160,9 +162,9 @@ def _fit_rigid_one(model: np.ndarray, observed: np.ndarray, weights: np.ndarray 
     usable = np.all(np.isfinite(model), axis=1) & np.all(np.isfinite(observed), axis=1)
     w = np.ones(len(model)) if weights is None else np.asarray(weights, dtype=np.float64)
     if w.shape != (len(model),):
-        raise ValueError(f"weights must have shape ({len(model)},), got {w.shape}")
+        raise GeometryError(f"weights must have shape ({len(model)},), got {w.shape}")
     if np.any(w < 0):
-        raise ValueError("weights must be non-negative")
+        raise GeometryError("weights must be non-negative")
     usable &= np.isfinite(w) & (w > 0)
     nan = np.full((3, 3), np.nan), np.full(3, np.nan)
     if np.count_nonzero(usable) < 3:

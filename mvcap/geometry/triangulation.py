@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from mvcap.errors import MvcapError
 from mvcap.geometry.camera import Camera, Rig
+from mvcap.geometry.errors import TriangulationError
+from mvcap.validate import check_count, check_positive
 
 __all__ = [
     "DEFAULT_THRESHOLD_SIGMAS",
@@ -64,7 +66,7 @@ def _usable_views(
         return usable, usable.astype(np.float64)
     weights = np.broadcast_to(np.asarray(weights, dtype=np.float64), usable.shape)
     if np.any(weights < 0):
-        raise ValueError("triangulation weights must be non-negative")
+        raise TriangulationError("triangulation weights must be non-negative")
     usable = usable & np.isfinite(weights) & (weights > 0)
     return usable, np.sqrt(np.where(usable, weights, 0.0))
 
@@ -121,10 +123,12 @@ def triangulate_dlt(
     projections = np.asarray(projections, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
     if projections.ndim != 3 or projections.shape[1:] != (3, 4):
-        raise ValueError(f"projections must have shape (C, 3, 4), got {projections.shape}")
+        raise TriangulationError(f"projections must have shape (C, 3, 4), got {projections.shape}")
     n_cameras = projections.shape[0]
     if points.ndim < 2 or points.shape[-2:] != (n_cameras, 2):
-        raise ValueError(f"points must have shape (..., {n_cameras}, 2) for {n_cameras} cameras, got {points.shape}")
+        raise TriangulationError(
+            f"points must have shape (..., {n_cameras}, 2) for {n_cameras} cameras, got {points.shape}"
+        )
     usable, row_scale = _usable_views(points, valid, weights)
     batch_shape = points.shape[:-2]
 
@@ -171,7 +175,9 @@ def normalized_observations(rig: Rig, pixels: np.ndarray) -> np.ndarray:
     """
     pixels = np.asarray(pixels, dtype=np.float64)
     if pixels.ndim < 2 or pixels.shape[-2:] != (len(rig), 2):
-        raise ValueError(f"pixels must have shape (..., {len(rig)}, 2) for a rig of {len(rig)}, got {pixels.shape}")
+        raise TriangulationError(
+            f"pixels must have shape (..., {len(rig)}, 2) for a rig of {len(rig)}, got {pixels.shape}"
+        )
     return np.stack([camera.undistort_points(pixels[..., c, :]) for c, camera in enumerate(rig.cameras)], axis=-2)
 
 
@@ -227,9 +233,9 @@ def reprojection_errors(rig: Rig, points3d: np.ndarray, observed_pixels: np.ndar
     points3d = np.asarray(points3d, dtype=np.float64)
     observed_pixels = np.asarray(observed_pixels, dtype=np.float64)
     if points3d.shape[-1:] != (3,):
-        raise ValueError(f"points3d must have shape (..., 3), got {points3d.shape}")
+        raise TriangulationError(f"points3d must have shape (..., 3), got {points3d.shape}")
     if observed_pixels.shape != points3d.shape[:-1] + (len(rig), 2):
-        raise ValueError(
+        raise TriangulationError(
             f"observed_pixels must have shape {points3d.shape[:-1] + (len(rig), 2)} for points of shape "
             f"{points3d.shape} and {len(rig)} cameras, got {observed_pixels.shape}"
         )
@@ -253,10 +259,6 @@ _CHI2_2_99_SQRT = math.sqrt(-2.0 * math.log(0.01))
 #: :func:`triangulate_robust` (Notes) for why the margin of 2.
 DEFAULT_THRESHOLD_SIGMAS = 2.0 * _CHI2_2_99_SQRT
 _REFINE_ITERATIONS = 5
-
-
-class TriangulationError(MvcapError, ValueError):
-    """An invalid argument of a triangulation function; the message names it and says what is wrong."""
 
 
 @dataclass(frozen=True)
@@ -524,20 +526,6 @@ def _fit(
     return points
 
 
-def _check_positive(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise TriangulationError(f"{name} must be a number, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise TriangulationError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
-def _check_count(name: str, value: int, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise TriangulationError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def triangulate_robust(
     rig: Rig,
     pixels: np.ndarray,
@@ -641,6 +629,53 @@ def triangulate_robust(
     chi-square inlier threshold), Sec. 5.2 and A6.2 (covariance of a least-squares estimate and
     Gauss-Newton).
     """
+    # Long: the docstring (steps, options, the gate's derivation); the body is the five steps as functions.
+    n_cameras = len(rig)
+    pixels, noise_px, threshold_px, min_views, max_pairs, seed = _checked_robust_options(
+        rig, pixels, noise_px, threshold_px, min_views, max_pairs, seed
+    )
+    batch_shape = pixels.shape[:-2]
+    pixels = pixels.reshape(-1, n_cameras, 2)
+    observed, weights = _observed_views(pixels, scores, batch_shape)
+    pixels = np.where(observed[..., None], pixels, np.nan)
+
+    extrinsics = extrinsic_matrices(rig)
+    normalized = normalized_observations(rig, pixels)
+    best_inliers = _best_hypotheses(rig, extrinsics, normalized, pixels, observed, threshold_px, max_pairs, seed)
+    views = _Views(rig, extrinsics, normalized, pixels, weights, refine)
+    points, inliers, enough = _fit_consensus(views, best_inliers, min_views)
+    points, inliers, errors = _refit_at_new_consensus(views, points, inliers, enough, observed, threshold_px, min_views)
+    valid = (count_views(inliers) >= min_views) & np.all(np.isfinite(points), axis=-1)
+    inliers &= valid[:, None]
+    points[~valid] = np.nan
+    errors[~valid] = np.nan
+    covariance = _covariance(rig, points, inliers, weights, valid, noise_px)
+
+    return RobustTriangulation(
+        points=points.reshape(batch_shape + (3,)),
+        inliers=inliers.reshape(batch_shape + (n_cameras,)),
+        reprojection_error_px=errors.reshape(batch_shape + (n_cameras,)),
+        n_views=count_views(inliers).reshape(batch_shape),
+        covariance=covariance.reshape(batch_shape + (3, 3)),
+    )
+
+
+class _Views(NamedTuple):
+    """The flattened observations of :func:`triangulate_robust` and the settings every :func:`_fit` of them uses."""
+
+    rig: Rig
+    extrinsics: np.ndarray  # (C, 3, 4)
+    normalized: np.ndarray  # (N, C, 2)
+    pixels: np.ndarray  # (N, C, 2)
+    weights: np.ndarray  # (N, C)
+    refine: bool
+
+
+def _checked_robust_options(
+    rig: Rig, pixels: np.ndarray, noise_px: float, threshold_px: float | None, min_views: int, max_pairs: int,
+    seed: int,
+) -> tuple[np.ndarray, float, float, int, int, int]:
+    """The arguments of :func:`triangulate_robust` checked: pixels (..., C, 2) as float64, then the options."""
     n_cameras = len(rig)
     if n_cameras < 2:
         raise TriangulationError(f"robust triangulation needs a rig of at least 2 cameras, got {n_cameras}")
@@ -649,40 +684,63 @@ def triangulate_robust(
         raise TriangulationError(
             f"pixels must have shape (..., {n_cameras}, 2) for a rig of {n_cameras} cameras, got {pixels.shape}"
         )
-    noise_px = _check_positive("noise_px", noise_px)
+    noise_px = check_positive("noise_px", noise_px, TriangulationError)
     threshold_px = (
-        DEFAULT_THRESHOLD_SIGMAS * noise_px if threshold_px is None else _check_positive("threshold_px", threshold_px)
+        DEFAULT_THRESHOLD_SIGMAS * noise_px
+        if threshold_px is None
+        else check_positive("threshold_px", threshold_px, TriangulationError)
     )
-    min_views = _check_count("min_views", min_views, 2)
-    max_pairs = _check_count("max_pairs", max_pairs, 1)
-    seed = _check_count("seed", seed, 0)
-    batch_shape = pixels.shape[:-2]
-    pixels = pixels.reshape(-1, n_cameras, 2)
-    n_points = pixels.shape[0]
+    min_views = check_count("min_views", min_views, 2, TriangulationError)
+    max_pairs = check_count("max_pairs", max_pairs, 1, TriangulationError)
+    seed = check_count("seed", seed, 0, TriangulationError)
+    return pixels, noise_px, threshold_px, min_views, max_pairs, seed
 
+
+def _observed_views(
+    pixels: np.ndarray, scores: np.ndarray | None, batch_shape: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which views observe each point (finite pixels, positive score), (N, C), and their weights, (N, C).
+
+    ``pixels`` (N, C, 2) are the detections flattened over ``batch_shape``, the leading axes ``scores``
+    must broadcast to; a view's weight is its score (1 without scores), 0 where it does not observe.
+    """
+    n_cameras = pixels.shape[1]
     observed = np.all(np.isfinite(pixels), axis=-1)
     if scores is None:
-        weights = np.ones(observed.shape)
-    else:
-        try:
-            weights = np.broadcast_to(np.asarray(scores, dtype=np.float64), batch_shape + (n_cameras,))
-        except ValueError as exc:
-            raise TriangulationError(
-                f"scores must have shape {batch_shape + (n_cameras,)} (one per view), got {np.shape(scores)}"
-            ) from exc
-        weights = weights.reshape(-1, n_cameras)
-        if np.any(weights < 0) or np.any(np.isinf(weights)):
-            raise TriangulationError("scores must be finite and non-negative")
-        observed &= np.isfinite(weights) & (weights > 0)
-        weights = np.where(observed, weights, 0.0)
-    pixels = np.where(observed[..., None], pixels, np.nan)
+        return observed, np.ones(observed.shape)
+    try:
+        weights = np.broadcast_to(np.asarray(scores, dtype=np.float64), batch_shape + (n_cameras,))
+    except ValueError as exc:
+        raise TriangulationError(
+            f"scores must have shape {batch_shape + (n_cameras,)} (one per view), got {np.shape(scores)}"
+        ) from exc
+    weights = weights.reshape(-1, n_cameras)
+    if np.any(weights < 0) or np.any(np.isinf(weights)):
+        raise TriangulationError("scores must be finite and non-negative")
+    observed &= np.isfinite(weights) & (weights > 0)
+    return observed, np.where(observed, weights, 0.0)
 
-    extrinsics = extrinsic_matrices(rig)
-    normalized = normalized_observations(rig, pixels)
+
+def _best_hypotheses(
+    rig: Rig,
+    extrinsics: np.ndarray,
+    normalized: np.ndarray,
+    pixels: np.ndarray,
+    observed: np.ndarray,
+    threshold_px: float,
+    max_pairs: int,
+    seed: int,
+) -> np.ndarray:
+    """Step 2 of :func:`triangulate_robust`: the inliers (N, C) of each point's best two-view hypothesis.
+
+    The best hypothesis has the most inliers, ties broken by the lowest sum of inlier errors; a point
+    without any observed pair has no inliers.
+    """
+    n_points, n_cameras = observed.shape
     pairs = camera_pairs(rig)
     slots, usable = _pair_slots(pairs, observed, max_pairs, np.random.default_rng(seed))
 
-    # Hypothesis stage: keep per point the pair with the best (inlier count, -inlier error sum).
+    # Keep per point the pair with the best (inlier count, -inlier error sum).
     best_key = np.full(n_points, -np.inf)
     best_inliers = np.zeros(observed.shape, dtype=bool)
     # Ranks a hypothesis by inlier count first: the error sum is always below threshold x C.
@@ -704,16 +762,43 @@ def triangulate_robust(
         better = key > best_key[index]
         best_key[index[better]] = key[better]
         best_inliers[index[better]] = inliers[better]
+    return best_inliers
 
+
+def _fit_consensus(
+    views: _Views, best_inliers: np.ndarray, min_views: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3 of :func:`triangulate_robust`: :func:`_fit` of the points with at least ``min_views`` inliers.
+
+    Returns the points (N, 3), NaN where too few inliers, their inliers (N, C) and that mask, (N,).
+    """
+    rig, extrinsics, normalized, pixels, weights, refine = views
     enough = count_views(best_inliers) >= min_views
     inliers = best_inliers & enough[:, None]
-    points = np.full((n_points, 3), np.nan)
+    points = np.full((len(best_inliers), 3), np.nan)
     if enough.any():
         points[enough] = _fit(
             rig, extrinsics, normalized[enough], pixels[enough], inliers[enough], weights[enough], refine
         )
+    return points, inliers, enough
 
-    # One re-evaluation of the consensus at the refitted point.
+
+def _refit_at_new_consensus(
+    views: _Views,
+    points: np.ndarray,
+    inliers: np.ndarray,
+    enough: np.ndarray,
+    observed: np.ndarray,
+    threshold_px: float,
+    min_views: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 4 of :func:`triangulate_robust`: one re-evaluation of the consensus at the fitted points.
+
+    Where the observed views within ``threshold_px`` of a point differ from its inliers, they become its
+    inliers, and the point is refitted to them if they are at least ``min_views``. Returns the points
+    (N, 3, ``points`` updated in place), the inliers (N, C) and the reprojection errors (N, C).
+    """
+    rig, extrinsics, normalized, pixels, weights, refine = views
     errors = reprojection_errors(rig, points, pixels)
     with np.errstate(invalid="ignore"):
         new_inliers = observed & (errors < threshold_px)
@@ -724,13 +809,17 @@ def triangulate_robust(
             rig, extrinsics, normalized[refit], pixels[refit], new_inliers[refit], weights[refit], refine
         )
         errors[refit] = reprojection_errors(rig, points[refit], pixels[refit])
-    inliers = np.where(changed[:, None], new_inliers, inliers)
-    valid = (count_views(inliers) >= min_views) & np.all(np.isfinite(points), axis=-1)
-    inliers &= valid[:, None]
-    points[~valid] = np.nan
-    errors[~valid] = np.nan
+    return points, np.where(changed[:, None], new_inliers, inliers), errors
 
-    covariance = np.full((n_points, 3, 3), np.nan)
+
+def _covariance(
+    rig: Rig, points: np.ndarray, inliers: np.ndarray, weights: np.ndarray, valid: np.ndarray, noise_px: float
+) -> np.ndarray:
+    """Step 5 of :func:`triangulate_robust`: ``noise_px^2 (sum_c w_c J_c^T J_c)^-1`` over the inlier views.
+
+    Shape (N, 3, 3); NaN for the points that are not ``valid`` or whose information matrix is singular.
+    """
+    covariance = np.full((len(points), 3, 3), np.nan)
     if valid.any():
         _, jacobian = _project_all(rig, points[valid])
         view_weights = np.where(inliers[valid], weights[valid], 0.0)
@@ -741,11 +830,4 @@ def triangulate_robust(
         block = np.full((np.count_nonzero(valid), 3, 3), np.nan)
         block[invertible] = noise_px**2 * np.linalg.inv(information[invertible])
         covariance[valid] = block
-
-    return RobustTriangulation(
-        points=points.reshape(batch_shape + (3,)),
-        inliers=inliers.reshape(batch_shape + (n_cameras,)),
-        reprojection_error_px=errors.reshape(batch_shape + (n_cameras,)),
-        n_views=count_views(inliers).reshape(batch_shape),
-        covariance=covariance.reshape(batch_shape + (3, 3)),
-    )
+    return covariance
