@@ -21,9 +21,10 @@ from numbers import Integral
 
 import numpy as np
 
-from mvcap.errors import MvcapError
 from mvcap.geometry.camera import Camera, Rig
+from mvcap.geometry.errors import PoseError
 from mvcap.geometry.rigid import fit_rigid, fit_rigid_batch, fit_rigid_triples, observation_weights
+from mvcap.validate import check_greater_than, check_interval, check_positive_integer
 
 __all__ = [
     "SUBSET_COLLINEAR_RTOL",
@@ -34,13 +35,6 @@ __all__ = [
     "lms_rigid",
     "required_subsets",
 ]
-
-
-
-
-
-
-
 
 
 # --------------------------------------------------------------------------------------------------
@@ -57,10 +51,6 @@ _GAUSS_MAD = 1.4826
 #: The robust scale is floored at this fraction of the data's extent, so that noise-free data does not
 #: reject its own rounding errors as outliers.
 _SCALE_FLOOR = 1e-9
-
-
-class PoseError(MvcapError, ValueError):
-    """Invalid input or option of a pose estimator (one-line message)."""
 
 
 @dataclass
@@ -104,14 +94,12 @@ def _failed(inlier_shape: tuple[int, ...], n_subsets: int = 0) -> LmsResult:
 
 
 def _check_lms_options(n_subsets: int | None, outlier_fraction: float, confidence: float, cutoff: float) -> None:
-    if n_subsets is not None and (isinstance(n_subsets, bool) or not isinstance(n_subsets, Integral) or n_subsets < 1):
-        raise PoseError(f"n_subsets must be a positive integer, got {n_subsets!r}")
-    if not 0.0 <= outlier_fraction < 1.0:
-        raise PoseError(f"outlier_fraction must be in [0, 1), got {outlier_fraction!r}")
-    if not 0.0 < confidence < 1.0:
-        raise PoseError(f"confidence must be in (0, 1), got {confidence!r}")
-    if not cutoff > 0.0:
-        raise PoseError(f"cutoff must be positive, got {cutoff!r}")
+    """The options the LMS estimators share; a :class:`PoseError` names the first one out of range."""
+    if n_subsets is not None:
+        check_positive_integer("n_subsets", n_subsets, PoseError)
+    check_interval("outlier_fraction", outlier_fraction, 0.0, 1.0, low_closed=True, high_closed=False, error=PoseError)
+    check_interval("confidence", confidence, 0.0, 1.0, low_closed=False, high_closed=False, error=PoseError)
+    check_greater_than("cutoff", cutoff, 0.0, PoseError)
 
 
 def required_subsets(outlier_fraction: float, confidence: float, subset_size: int) -> int:
@@ -243,12 +231,6 @@ def _robust_scale(least_median_square: float, n: int, p: int, extent: float) -> 
     return max(_GAUSS_MAD * correction * math.sqrt(least_median_square), _SCALE_FLOOR * extent)
 
 
-
-
-
-
-
-
 def _order_statistic(values: np.ndarray, n: int) -> np.ndarray:
     """The median used by LMS: the ``(n // 2 + 1)``-th smallest along the last axis (the median for odd n)."""
     return np.partition(values, n // 2, axis=-1)[..., n // 2]
@@ -320,22 +302,10 @@ def lms_rigid(
     S. Umeyama, "Least-squares estimation of transformation parameters between two point patterns",
     IEEE Trans. PAMI 13(4):376-380, 1991.
     """
+    # Long: the docstring (the four steps, options and references); the body is those steps.
     _check_lms_options(n_subsets, outlier_fraction, confidence, cutoff)
-    model = np.asarray(model, dtype=np.float64)
-    observed = np.asarray(observed, dtype=np.float64)
-    if model.ndim != 2 or model.shape[1] != 3 or model.shape != observed.shape:
-        raise PoseError(
-            f"model and observed points must both have shape (N, 3), got {model.shape} and {observed.shape}"
-        )
+    model, observed, usable_weights = _checked_correspondences(model, observed, weights)
     n_points = model.shape[0]
-    if weights is not None:
-        weights = np.asarray(weights, dtype=np.float64)
-        if weights.shape != (n_points,):
-            raise PoseError(f"weights must have shape ({n_points},), got {weights.shape}")
-    try:
-        usable_weights = observation_weights(observed, weights) * np.all(np.isfinite(model), axis=1)
-    except ValueError as exc:
-        raise PoseError(str(exc)) from exc
     usable = np.flatnonzero(usable_weights > 0)
     p = 3
     count = n_subsets if n_subsets is not None else required_subsets(outlier_fraction, confidence, p)
@@ -345,13 +315,7 @@ def lms_rigid(
     subsets = _draw_subsets(model_used, np.arange(usable.size), p, count, np.random.default_rng(seed))
     if subsets.shape[0] == 0:
         return _failed((n_points,))
-
-    rotation, translation = fit_rigid_triples(model_used[subsets], observed_used[subsets])
-    # Component-first layout (3, n, S): three (n, 3) x (3, S) products and contiguous length-S rows.
-    offset = np.matmul(model_used[None], rotation) + (translation[:, None, :] - observed_used.T[:, :, None])
-    squared = (offset[0] ** 2 + offset[1] ** 2 + offset[2] ** 2).T  # (S, n)
-    squared = np.where(np.isfinite(squared), squared, np.inf)  # a collinear observed triple has no pose
-    medians = _order_statistic(squared, usable.size)
+    squared, medians = _triple_squared_residuals(model_used, observed_used, subsets)
     best = int(np.argmin(medians))
 
     extent = float(np.sqrt(np.mean(np.sum((observed_used - observed_used.mean(axis=0)) ** 2, axis=1))))
@@ -369,6 +333,42 @@ def lms_rigid(
     )
 
 
+def _checked_correspondences(
+    model: np.ndarray, observed: np.ndarray, weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The point sets of :func:`lms_rigid` (N, 3) as float64, and each correspondence's weight, (N,), 0 if unusable."""
+    model = np.asarray(model, dtype=np.float64)
+    observed = np.asarray(observed, dtype=np.float64)
+    if model.ndim != 2 or model.shape[1] != 3 or model.shape != observed.shape:
+        raise PoseError(
+            f"model and observed points must both have shape (N, 3), got {model.shape} and {observed.shape}"
+        )
+    n_points = model.shape[0]
+    if weights is not None:
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.shape != (n_points,):
+            raise PoseError(f"weights must have shape ({n_points},), got {weights.shape}")
+    try:
+        usable_weights = observation_weights(observed, weights) * np.all(np.isfinite(model), axis=1)
+    except ValueError as exc:
+        raise PoseError(str(exc)) from exc
+    return model, observed, usable_weights
+
+
+def _triple_squared_residuals(
+    model: np.ndarray, observed: np.ndarray, subsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2 of :func:`lms_rigid`: squared residuals (S, n) of all n points under each triple's fit, and their medians.
+
+    ``model`` and ``observed`` (n, 3) are the usable points, ``subsets`` (S, 3) rows of indices into them;
+    the residuals are ``inf`` where a subset has no pose (a collinear observed triple).
+    """
+    rotation, translation = fit_rigid_triples(model[subsets], observed[subsets])
+    # Component-first layout (3, n, S): three (n, 3) x (3, S) products and contiguous length-S rows.
+    offset = np.matmul(model[None], rotation) + (translation[:, None, :] - observed.T[:, :, None])
+    squared = (offset[0] ** 2 + offset[1] ** 2 + offset[2] ** 2).T  # (S, n)
+    squared = np.where(np.isfinite(squared), squared, np.inf)  # a collinear observed triple has no pose
+    return squared, _order_statistic(squared, model.shape[0])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -517,36 +517,11 @@ def haralick_pose(
     corresponding point data", IEEE Trans. SMC 19(6):1426-1446, 1989.
     Wu & Huang 1999, Sec. 3.2 (the LS pose of each LMS subset).
     """
-    model = np.asarray(model, dtype=np.float64)
-    rays = np.asarray(rays, dtype=np.float64)
-    if model.ndim < 2 or model.shape[-1] != 3 or rays.shape[-1:] != (3,) or rays.shape[-2] != model.shape[-2]:
-        raise PoseError(f"model points and rays must have shape (..., N, 3), got {model.shape} and {rays.shape}")
-    if not (isinstance(max_iterations, Integral) and max_iterations >= 1):
-        raise PoseError(f"max_iterations must be a positive integer, got {max_iterations!r}")
-    if not tol >= 0.0:
-        raise PoseError(f"tol must be non-negative, got {tol!r}")
-    shape = np.broadcast_shapes(model.shape, rays.shape, () if origins is None else np.shape(origins))
-    batch_shape, n = shape[:-2], shape[-2]
-    model = np.broadcast_to(model, shape).reshape(-1, n, 3)
-    rays = np.broadcast_to(rays, shape).reshape(-1, n, 3)
-    origins = (
-        np.zeros_like(rays) if origins is None else np.broadcast_to(np.asarray(origins, float), shape).reshape(-1, n, 3)
-    )
-    if initial_depths is None:
-        spread = np.max(np.linalg.norm(origins - origins.mean(axis=1, keepdims=True), axis=-1), axis=1)
-        depths = np.repeat(_weak_perspective_depth(model, rays)[:, None], n, axis=1)
-        several = spread > 1e-12
-        if np.any(several):
-            with np.errstate(all="ignore"):
-                point = _nearest_point_to_rays(rays[several], origins[several])
-            offset = point[:, None, :] - origins[several]
-            depths[several] = np.einsum("bni,bni->bn", offset, rays[several]) / np.sum(rays[several] ** 2, axis=-1)
-    else:
-        depths = np.broadcast_to(np.asarray(initial_depths, dtype=np.float64), shape[:-1]).reshape(-1, n)
-    good = np.all(np.isfinite(model) & np.isfinite(rays) & np.isfinite(origins), axis=(1, 2))
-    good &= np.all(np.isfinite(depths), axis=1) & (n >= 3)
-    if n >= 3:
-        good &= _non_collinear(np.where(np.isfinite(model), model, 0.0))
+    # Long: the docstring (the alternation, its multi-view form, options); the body is four short steps.
+    model, rays, origins, shape = _haralick_inputs(model, rays, origins, tol, max_iterations)
+    batch_shape = shape[:-2]
+    depths = _start_depths(model, rays, origins, initial_depths, shape)
+    good = _solvable(model, rays, origins, depths)
     rotation = np.full((model.shape[0], 3, 3), np.nan)
     translation = np.full((model.shape[0], 3), np.nan)
     iterations = np.zeros(model.shape[0], dtype=np.int64)
@@ -559,6 +534,56 @@ def haralick_pose(
     if not batch_shape:
         return rotation, translation, int(iterations[0])
     return rotation, translation, iterations.reshape(batch_shape)
+
+
+def _haralick_inputs(
+    model: np.ndarray, rays: np.ndarray, origins: np.ndarray | None, tol: float, max_iterations: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]]:
+    """The arguments of :func:`haralick_pose` checked and flattened: model, rays, origins (B, N, 3), broadcast shape."""
+    model = np.asarray(model, dtype=np.float64)
+    rays = np.asarray(rays, dtype=np.float64)
+    if model.ndim < 2 or model.shape[-1] != 3 or rays.shape[-1:] != (3,) or rays.shape[-2] != model.shape[-2]:
+        raise PoseError(f"model points and rays must have shape (..., N, 3), got {model.shape} and {rays.shape}")
+    if not (isinstance(max_iterations, Integral) and max_iterations >= 1):
+        raise PoseError(f"max_iterations must be a positive integer, got {max_iterations!r}")
+    if not tol >= 0.0:
+        raise PoseError(f"tol must be non-negative, got {tol!r}")
+    shape = np.broadcast_shapes(model.shape, rays.shape, () if origins is None else np.shape(origins))
+    n = shape[-2]
+    model = np.broadcast_to(model, shape).reshape(-1, n, 3)
+    rays = np.broadcast_to(rays, shape).reshape(-1, n, 3)
+    origins = (
+        np.zeros_like(rays) if origins is None else np.broadcast_to(np.asarray(origins, float), shape).reshape(-1, n, 3)
+    )
+    return model, rays, origins, shape
+
+
+def _start_depths(
+    model: np.ndarray, rays: np.ndarray, origins: np.ndarray, initial_depths: np.ndarray | None, shape: tuple[int, ...]
+) -> np.ndarray:
+    """The depths (B, N) :func:`haralick_pose` starts from: given, or its defaults for one camera or several."""
+    n = shape[-2]
+    if initial_depths is not None:
+        return np.broadcast_to(np.asarray(initial_depths, dtype=np.float64), shape[:-1]).reshape(-1, n)
+    spread = np.max(np.linalg.norm(origins - origins.mean(axis=1, keepdims=True), axis=-1), axis=1)
+    depths = np.repeat(_weak_perspective_depth(model, rays)[:, None], n, axis=1)
+    several = spread > 1e-12
+    if np.any(several):
+        with np.errstate(all="ignore"):
+            point = _nearest_point_to_rays(rays[several], origins[several])
+        offset = point[:, None, :] - origins[several]
+        depths[several] = np.einsum("bni,bni->bn", offset, rays[several]) / np.sum(rays[several] ** 2, axis=-1)
+    return depths
+
+
+def _solvable(model: np.ndarray, rays: np.ndarray, origins: np.ndarray, depths: np.ndarray) -> np.ndarray:
+    """Which problems (B,) :func:`haralick_pose` can solve: finite, at least 3 points, not collinear."""
+    n = model.shape[1]
+    good = np.all(np.isfinite(model) & np.isfinite(rays) & np.isfinite(origins), axis=(1, 2))
+    good &= np.all(np.isfinite(depths), axis=1) & (n >= 3)
+    if n >= 3:
+        good &= _non_collinear(np.where(np.isfinite(model), model, 0.0))
+    return good
 
 
 def _camera_depths(model: np.ndarray, rays_cam: np.ndarray, cam_of: np.ndarray, n_cameras: int) -> np.ndarray:
@@ -638,7 +663,50 @@ def lms_pose_2d(
     ----------
     Wu & Huang 1999, Sec. 3.2; Haralick et al., IEEE Trans. SMC 19(6), 1989; Rousseeuw & Leroy 1987.
     """
+    # Long: the docstring (the five steps, why subsets of four, options); the body is those steps.
     _check_lms_options(n_subsets, outlier_fraction, confidence, cutoff)
+    model, pixels, cameras, inlier_shape = _checked_image_points(model, camera, pixels)
+    n_points = model.shape[0]
+
+    usable = np.all(np.isfinite(pixels), axis=-1) & np.all(np.isfinite(model), axis=-1)
+    cam_of, point_of = np.nonzero(usable)
+    p = 4
+    count = n_subsets if n_subsets is not None else required_subsets(outlier_fraction, confidence, p)
+    if cam_of.size < p:
+        return _failed(inlier_shape)
+    rays, origins, observed, depths = _observation_rays(model, cameras, pixels, usable, cam_of, point_of)
+
+    subsets = _draw_subsets(model, point_of, p, count, np.random.default_rng(seed))
+    if subsets.shape[0] == 0:
+        return _failed(inlier_shape)
+    rotation, translation, squared, medians = _subset_squared_reprojections(
+        model, cameras, observed, cam_of, point_of, rays, origins, depths, subsets, tol, max_iterations
+    )
+    best = int(np.argmin(medians))
+    if not np.isfinite(medians[best]):
+        return _failed(inlier_shape, int(subsets.shape[0]))
+
+    scale = _robust_scale(float(medians[best]), cam_of.size, p, 1.0)
+    keep = np.sqrt(squared[best]) <= cutoff * scale
+    inliers = np.zeros((len(cameras), n_points), dtype=bool)
+    inliers[cam_of[keep], point_of[keep]] = True
+    refit_rotation, refit_translation = _refit_on_inliers(
+        model, point_of[keep], rays[keep], origins[keep], rotation[best], translation[best], tol, max_iterations
+    )
+    return LmsResult(
+        rotation=refit_rotation,
+        translation=refit_translation,
+        inliers=inliers.reshape(inlier_shape),
+        scale=scale,
+        median_residual=math.sqrt(float(medians[best])),
+        n_subsets=int(subsets.shape[0]),
+    )
+
+
+def _checked_image_points(
+    model: np.ndarray, camera: Camera | Rig, pixels: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, list[Camera], tuple[int, ...]]:
+    """The arguments of :func:`lms_pose_2d` checked: model (N, 3), pixels (C, N, 2), the cameras, the inliers' shape."""
     model = np.asarray(model, dtype=np.float64)
     pixels = np.asarray(pixels, dtype=np.float64)
     if model.ndim != 2 or model.shape[1] != 3:
@@ -653,13 +721,22 @@ def lms_pose_2d(
         )
     pixels = pixels.reshape(len(cameras), n_points, 2)
     inlier_shape = (n_points,) if single else (len(cameras), n_points)
+    return model, pixels, cameras, inlier_shape
 
-    usable = np.all(np.isfinite(pixels), axis=-1) & np.all(np.isfinite(model), axis=-1)
-    cam_of, point_of = np.nonzero(usable)
-    p = 4
-    count = n_subsets if n_subsets is not None else required_subsets(outlier_fraction, confidence, p)
-    if cam_of.size < p:
-        return _failed(inlier_shape)
+
+def _observation_rays(
+    model: np.ndarray,
+    cameras: list[Camera],
+    pixels: np.ndarray,
+    usable: np.ndarray,
+    cam_of: np.ndarray,
+    point_of: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World rays of the n usable observations (``usable`` (C, N), indexed by ``cam_of`` and ``point_of``).
+
+    Returns the ray directions ``R_cam^T [x, y, 1]`` (n, 3), their origins (camera centres, (n, 3)), the
+    observed pixels (n, 2) and each ray's start depth (n,), its camera's robust weak-perspective depth.
+    """
     normalised = np.concatenate(
         [cam.undistort_points(pixels[index][usable[index]]) for index, cam in enumerate(cameras)]
     )
@@ -669,10 +746,27 @@ def lms_pose_2d(
     origins = np.stack([cam.center for cam in cameras])[cam_of]
     observed = pixels[cam_of, point_of]
     depths = _camera_depths(model[point_of], rays_cam, cam_of, len(cameras))
+    return rays, origins, observed, depths
 
-    subsets = _draw_subsets(model, point_of, p, count, np.random.default_rng(seed))
-    if subsets.shape[0] == 0:
-        return _failed(inlier_shape)
+
+def _subset_squared_reprojections(
+    model: np.ndarray,
+    cameras: list[Camera],
+    observed: np.ndarray,
+    cam_of: np.ndarray,
+    point_of: np.ndarray,
+    rays: np.ndarray,
+    origins: np.ndarray,
+    depths: np.ndarray,
+    subsets: np.ndarray,
+    tol: float,
+    max_iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Steps 2-3 of :func:`lms_pose_2d`: each subset's pose, and the squared reprojection errors of all observations.
+
+    Returns the rotations (S, 3, 3), translations (S, 3), squared errors (S, n) (``inf`` where a point
+    does not project) and their medians (S,).
+    """
     rotation, translation, _ = _haralick_iterate(
         model[point_of[subsets]], rays[subsets], origins[subsets], depths[subsets], tol, max_iterations
     )
@@ -680,29 +774,31 @@ def lms_pose_2d(
     predicted = np.stack([cam.project(world) for cam in cameras])  # (C, S, N, 2)
     squared = np.sum((predicted[cam_of, :, point_of] - observed[:, None, :]) ** 2, axis=-1).T  # (S, n)
     squared = np.where(np.isfinite(squared), squared, np.inf)
-    medians = _order_statistic(squared, cam_of.size)
-    best = int(np.argmin(medians))
-    if not np.isfinite(medians[best]):
-        return _failed(inlier_shape, int(subsets.shape[0]))
+    return rotation, translation, squared, _order_statistic(squared, cam_of.size)
 
-    scale = _robust_scale(float(medians[best]), cam_of.size, p, 1.0)
-    keep = np.sqrt(squared[best]) <= cutoff * scale
-    inliers = np.zeros((len(cameras), n_points), dtype=bool)
-    inliers[cam_of[keep], point_of[keep]] = True
+
+def _refit_on_inliers(
+    model: np.ndarray,
+    point_of: np.ndarray,
+    rays: np.ndarray,
+    origins: np.ndarray,
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    tol: float,
+    max_iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 5 of :func:`lms_pose_2d`: Haralick's LS pose of the inlier observations, from the least-median pose.
+
+    ``point_of``, ``rays`` and ``origins`` are those of the inlier observations only. NaN pose when they
+    see fewer than 3 distinct model points or collinear ones.
+    """
     refit_rotation, refit_translation = np.full((3, 3), np.nan), np.full(3, np.nan)
-    kept_points = np.unique(point_of[keep])
+    kept_points = np.unique(point_of)
     if kept_points.size >= 3 and _non_collinear(model[kept_points][None])[0]:
-        start = np.einsum("ij,nj->ni", rotation[best], model[point_of[keep]]) + translation[best] - origins[keep]
-        start_depths = np.einsum("ni,ni->n", start, rays[keep]) / np.einsum("ni,ni->n", rays[keep], rays[keep])
+        start = np.einsum("ij,nj->ni", rotation, model[point_of]) + translation - origins
+        start_depths = np.einsum("ni,ni->n", start, rays) / np.einsum("ni,ni->n", rays, rays)
         fitted = _haralick_iterate(
-            model[point_of[keep]][None], rays[keep][None], origins[keep][None], start_depths[None], tol, max_iterations
+            model[point_of][None], rays[None], origins[None], start_depths[None], tol, max_iterations
         )
         refit_rotation, refit_translation = fitted[0][0], fitted[1][0]
-    return LmsResult(
-        rotation=refit_rotation,
-        translation=refit_translation,
-        inliers=inliers.reshape(inlier_shape),
-        scale=scale,
-        median_residual=math.sqrt(float(medians[best])),
-        n_subsets=int(subsets.shape[0]),
-    )
+    return refit_rotation, refit_translation

@@ -108,6 +108,7 @@ def fit_rigid(
     K. S. Arun, T. S. Huang and S. D. Blostein, "Least-squares fitting of two 3-D point sets", IEEE
     Trans. PAMI 9(5):698-700, 1987.
     """
+    # Long: mostly the docstring; the body is one vectorised Kabsch/Umeyama solution.
     model = np.asarray(model, dtype=np.float64)
     observed = np.asarray(observed, dtype=np.float64)
     if model.ndim < 2 or model.shape[-1] != 3 or observed.ndim < 2 or observed.shape[-1] != 3:
