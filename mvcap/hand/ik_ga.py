@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import ABDUCTION_SIGN, DIP_PIP_RATIO, FINGER_KEYPOINTS, JOINT_LIMITS, N_JOINTS, HandModel
 
 __all__ = ["GAResult", "ik_ga"]
@@ -141,23 +142,11 @@ def ik_ga(
     ----------
     Wu & Huang 1999, Sec. 3.3; Goldberg 1989.
     """
-    rotation = np.asarray(rotation, dtype=np.float64)
-    translation = np.asarray(translation, dtype=np.float64)
-    observed = np.asarray(observed, dtype=np.float64)
-    seeds = np.atleast_2d(np.asarray(seeds, dtype=np.float64))
-    if rotation.shape != (3, 3) or translation.shape != (3,) or observed.shape != (21, 3):
-        raise ValueError("ik_ga takes rotation (3, 3), translation (3,) and observed (21, 3)")
-    if seeds.ndim != 2 or seeds.shape[1] != N_JOINTS or len(seeds) < 1 or not np.all(np.isfinite(seeds)):
-        raise ValueError(f"seeds must be a finite array of shape (S, {N_JOINTS}), S >= 1, got {seeds.shape}")
-    if not 1 <= bits <= 20:
-        raise ValueError(f"bits must be between 1 and 20, got {bits}")
-    if elite < 1 or population < max(elite + 2, len(seeds)):
-        raise ValueError(f"population ({population}) must hold the elite ({elite}) + 2 and every seed ({len(seeds)})")
-    if generations < 0 or patience < 1:
-        raise ValueError("generations must be >= 0 and patience >= 1")
-    if prior_weights is not None and prior_mean is None:
-        raise ValueError("prior_weights need prior_mean")
-
+    # Long: the docstring (every GA setting); the body checks, encodes the seeds and runs the kernel.
+    rotation, translation, observed, seeds = _checked_ga_inputs(
+        rotation, translation, observed, seeds, bits, population, generations, patience, elite, prior_weights,
+        prior_mean,
+    )
     used = np.where(np.all(np.isfinite(observed), axis=1), np.asarray(weights, dtype=np.float64), 0.0)
     if fingertips_only:
         used[_MOVING_KEYPOINTS[:, :-1].ravel()] = 0.0
@@ -170,17 +159,14 @@ def ik_ga(
     string_bits = int(n_genes.min()) * bits
     mutation = 1.0 / string_bits if mutation_rate is None else float(mutation_rate)
     if not (0.0 <= mutation <= 1.0 and 0.0 <= crossover_rate <= 1.0):
-        raise ValueError(f"mutation_rate and crossover_rate must be in [0, 1], got {mutation} and {crossover_rate}")
+        raise HandError(f"mutation_rate and crossover_rate must be in [0, 1], got {mutation} and {crossover_rate}")
     limits = JOINT_LIMITS.reshape(5, 4, 2)
     prior = np.zeros((5, 4)) if prior_mean is None else np.asarray(prior_mean, dtype=np.float64).reshape(5, 4)
     lambdas = np.zeros((5, 4)) if prior_weights is None else np.asarray(prior_weights, dtype=np.float64).reshape(5, 4)
 
-    clipped = np.clip(seeds, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]).reshape(len(seeds), 5, 4)
     span = limits[..., 1] - limits[..., 0]
     levels = (1 << bits) - 1
-    seed_levels = np.rint((clipped - limits[..., 0]) / span * levels).astype(np.int64)  # (S, 5, 4)
-    seed_codes = seed_levels ^ (seed_levels >> 1)  # binary -> Gray
-
+    seed_codes = _seed_codes(seeds, limits, span, levels)
     best_levels, fitness, seed_fitness, generations_run, evaluations = _genetic_search(
         model.palm[1:].copy(), model.base_rotations.copy(), model.segments.copy(), ABDUCTION_SIGN.copy(),
         float(model.mirror), targets, target_weights, limits.copy(), n_genes, bool(model.couple_dip),
@@ -192,6 +178,46 @@ def ik_ga(
     if model.couple_dip:
         angles[1:, 3] = DIP_PIP_RATIO * angles[1:, 2]
     return GAResult(angles.reshape(N_JOINTS), fitness, seed_fitness, generations_run, int(evaluations))
+
+
+def _checked_ga_inputs(
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    observed: np.ndarray,
+    seeds: np.ndarray,
+    bits: int,
+    population: int,
+    generations: int,
+    patience: int,
+    elite: int,
+    prior_weights: np.ndarray | None,
+    prior_mean: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arguments of :func:`ik_ga` checked: the pose, the observations and the seeds (S, 20) as float64."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    observed = np.asarray(observed, dtype=np.float64)
+    seeds = np.atleast_2d(np.asarray(seeds, dtype=np.float64))
+    if rotation.shape != (3, 3) or translation.shape != (3,) or observed.shape != (21, 3):
+        raise HandError("ik_ga takes rotation (3, 3), translation (3,) and observed (21, 3)")
+    if seeds.ndim != 2 or seeds.shape[1] != N_JOINTS or len(seeds) < 1 or not np.all(np.isfinite(seeds)):
+        raise HandError(f"seeds must be a finite array of shape (S, {N_JOINTS}), S >= 1, got {seeds.shape}")
+    if not 1 <= bits <= 20:
+        raise HandError(f"bits must be between 1 and 20, got {bits}")
+    if elite < 1 or population < max(elite + 2, len(seeds)):
+        raise HandError(f"population ({population}) must hold the elite ({elite}) + 2 and every seed ({len(seeds)})")
+    if generations < 0 or patience < 1:
+        raise HandError("generations must be >= 0 and patience >= 1")
+    if prior_weights is not None and prior_mean is None:
+        raise HandError("prior_weights need prior_mean")
+    return rotation, translation, observed, seeds
+
+
+def _seed_codes(seeds: np.ndarray, limits: np.ndarray, span: np.ndarray, levels: int) -> np.ndarray:
+    """The seeds (S, 20) clipped into the limits, on the GA's grid of ``levels + 1`` levels, Gray-coded: (S, 5, 4)."""
+    clipped = np.clip(seeds, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]).reshape(len(seeds), 5, 4)
+    seed_levels = np.rint((clipped - limits[..., 0]) / span * levels).astype(np.int64)  # (S, 5, 4)
+    return seed_levels ^ (seed_levels >> 1)  # binary -> Gray
 
 
 # --------------------------------------------------------------------------------------------------

@@ -22,11 +22,13 @@ large-scale bound-constrained minimization problems", SIAM J. Sci. Comput. 21(1)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from mvcap.geometry.rigid import observation_weights
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import ABDUCTION_SIGN, FINGER_KEYPOINTS, N_JOINTS, N_KEYPOINTS, HandModel
 from mvcap.hand.objective import CHAIN_DEPENDENCE, hand_error
 
@@ -100,7 +102,7 @@ def finger_jacobian(model: HandModel, angles: np.ndarray) -> tuple[np.ndarray, n
     """
     angles = np.asarray(angles, dtype=np.float64)
     if angles.shape[-2:] != (5, 4):
-        raise ValueError(f"finger angles must have shape (..., 5, 4), got {angles.shape}")
+        raise HandError(f"finger angles must have shape (..., 5, 4), got {angles.shape}")
     rotations = model.base_rotations  # (5, 3, 3): columns rest direction, flexion axis, dorsal direction
     lengths = model.segments  # (5, 3)
     abduction_sign = ABDUCTION_SIGN
@@ -145,9 +147,9 @@ def _free_start(model: HandModel, initial: np.ndarray) -> np.ndarray:
     if initial.shape == (N_JOINTS,) and n_free != N_JOINTS:
         initial = model.free(initial)
     if initial.shape != (n_free,):
-        raise ValueError(f"initial angles must have shape ({n_free},) free or ({N_JOINTS},) all, got {initial.shape}")
+        raise HandError(f"initial angles must have shape ({n_free},) free or ({N_JOINTS},) all, got {initial.shape}")
     if not np.all(np.isfinite(initial)):
-        raise ValueError("initial angles must be finite")
+        raise HandError("initial angles must be finite")
     return np.clip(initial, model.free_limits[:, 0], model.free_limits[:, 1])
 
 
@@ -213,31 +215,10 @@ def ik_lm(
     ----------
     Wu & Huang 1999 (inverse kinematics with the palm pose fixed); Branch, Coleman & Li 1999 (trf).
     """
-    rotation = np.asarray(rotation, dtype=np.float64)
-    translation = np.asarray(translation, dtype=np.float64)
-    observed = np.asarray(observed, dtype=np.float64)
-    if rotation.shape != (3, 3) or translation.shape != (3,) or observed.shape != (N_KEYPOINTS, 3):
-        raise ValueError(
-            f"ik_lm takes rotation (3, 3), translation (3,) and observed (21, 3), got {rotation.shape}, "
-            f"{translation.shape} and {observed.shape}"
-        )
-    if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))):
-        raise ValueError("ik_lm needs a finite palm pose")
-    if max_nfev < 1:
-        raise ValueError(f"max_nfev must be at least 1, got {max_nfev}")
-    start = _free_start(model, initial)
-    used_weights = observation_weights(observed, weights)
-    if used_weights.shape != (N_KEYPOINTS,):
-        raise ValueError(f"weights must have shape ({N_KEYPOINTS},), got {used_weights.shape}")
-    if fingertips_only:
-        not_tips = _MOVING_KEYPOINTS[:, :-1].ravel()
-        used_weights[not_tips] = 0.0
-
-    if prior_weights is not None:
-        prior_weights = np.asarray(prior_weights, dtype=np.float64)
-        prior_mean = np.asarray(prior_mean, dtype=np.float64)
-        if prior_weights.shape != (N_JOINTS,) or prior_mean.shape != (N_JOINTS,):
-            raise ValueError(f"prior_mean and prior_weights must have shape ({N_JOINTS},)")
+    # Long: the docstring (the method, options and guarantees); the body is the steps below.
+    rotation, translation, observed, start, used_weights, prior_mean, prior_weights = _checked_ik_inputs(
+        model, rotation, translation, observed, weights, initial, fingertips_only, prior_mean, prior_weights, max_nfev
+    )
 
     def error_of(free: np.ndarray) -> float:
         return float(hand_error(model, rotation, translation, model.expand(free), observed, used_weights,
@@ -246,19 +227,124 @@ def ik_lm(
     initial_error = error_of(start)
     moving_weights = used_weights[_MOVING_KEYPOINTS].ravel()  # (15,)
     rows = np.flatnonzero(moving_weights > 0)
+    expansion, prior_rows, prior_offsets, active = _active_angles(model, len(start), rows, prior_mean, prior_weights)
+    if active.size == 0:
+        return IKResult(model.expand(start), start, initial_error, initial_error, 0, True)
+    residuals, jacobian = _least_squares_problem(
+        model, rotation, translation, observed, start, active, moving_weights, rows, expansion, prior_rows,
+        prior_offsets,
+    )
+
+    # Imported here, not at module level: scipy.optimize takes ~0.3 s to import, a third of the start-up of every
+    # `mvcap process`, and the default pipeline (GA) does not need it.
+    from scipy.optimize import least_squares
+
+    limits = model.free_limits[active]
+    solution = least_squares(
+        residuals,
+        start[active],
+        jac=jacobian,
+        bounds=(limits[:, 0], limits[:, 1]),
+        method="trf",
+        ftol=ftol,
+        xtol=1e-12,
+        gtol=1e-12,
+        max_nfev=max_nfev,
+    )
+    free = start.copy()
+    free[active] = np.clip(solution.x, limits[:, 0], limits[:, 1])
+    final_error = error_of(free)
+    converged = bool(solution.status > 0)
+    # trf starts from a point moved strictly inside the bounds, so it can end marginally worse than a
+    # start that was already optimal on a bound.
+    if not final_error <= initial_error:  # also catches NaN
+        return IKResult(model.expand(start), start, initial_error, initial_error, int(solution.nfev), converged)
+    return IKResult(model.expand(free), free, final_error, initial_error, int(solution.nfev), converged)
+
+
+def _checked_ik_inputs(
+    model: HandModel,
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    observed: np.ndarray,
+    weights: np.ndarray | None,
+    initial: np.ndarray,
+    fingertips_only: bool,
+    prior_mean: np.ndarray | None,
+    prior_weights: np.ndarray | None,
+    max_nfev: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The arguments of :func:`ik_lm` checked: the pose, observations, start, keypoint weights and prior as float64.
+
+    The keypoint weights (21,) are 0 for unobserved keypoints and, with ``fingertips_only``, for all but the tips.
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    observed = np.asarray(observed, dtype=np.float64)
+    if rotation.shape != (3, 3) or translation.shape != (3,) or observed.shape != (N_KEYPOINTS, 3):
+        raise HandError(
+            f"ik_lm takes rotation (3, 3), translation (3,) and observed (21, 3), got {rotation.shape}, "
+            f"{translation.shape} and {observed.shape}"
+        )
+    if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))):
+        raise HandError("ik_lm needs a finite palm pose")
+    if max_nfev < 1:
+        raise HandError(f"max_nfev must be at least 1, got {max_nfev}")
+    start = _free_start(model, initial)
+    used_weights = observation_weights(observed, weights)
+    if used_weights.shape != (N_KEYPOINTS,):
+        raise HandError(f"weights must have shape ({N_KEYPOINTS},), got {used_weights.shape}")
+    if fingertips_only:
+        not_tips = _MOVING_KEYPOINTS[:, :-1].ravel()
+        used_weights[not_tips] = 0.0
+
+    if prior_weights is not None:
+        prior_weights = np.asarray(prior_weights, dtype=np.float64)
+        prior_mean = np.asarray(prior_mean, dtype=np.float64)
+        if prior_weights.shape != (N_JOINTS,) or prior_mean.shape != (N_JOINTS,):
+            raise HandError(f"prior_mean and prior_weights must have shape ({N_JOINTS},)")
+    return rotation, translation, observed, start, used_weights, prior_mean, prior_weights
+
+
+def _active_angles(
+    model: HandModel, n_free: int, rows: np.ndarray, prior_mean: np.ndarray | None, prior_weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The free angles :func:`ik_lm` optimises: those that move a used keypoint or have a prior.
+
+    ``rows`` are the used moving keypoints (indices into the 15 of the five fingers). Returns the expansion
+    ``d angles / d free`` (20, n_free), the prior's residual rows (P, n_free) and offsets (P,), and the
+    indices of the active free angles.
+    """
     # d angles / d free, shape (20, n_free): expand() is linear.
-    expansion = model.expand(np.eye(len(start))).T
+    expansion = model.expand(np.eye(n_free)).T
     dependence = np.zeros((5, 3, 5, 4), dtype=bool)
     dependence[np.arange(5), :, np.arange(5), :] = CHAIN_DEPENDENCE
     free_dependence = (dependence.reshape(15, N_JOINTS).astype(np.float64) @ np.abs(expansion)) > 0
     # Prior residuals sqrt(lambda_j) (angle_j - mu_j); angle = expansion @ free, so their Jacobian is linear.
-    prior_rows = np.zeros((0, len(start))) if prior_weights is None else (
+    prior_rows = np.zeros((0, n_free)) if prior_weights is None else (
         np.sqrt(prior_weights)[:, None] * expansion)[prior_weights > 0]
     prior_offsets = np.zeros(0) if prior_weights is None else (np.sqrt(prior_weights) * prior_mean)[prior_weights > 0]
     active = np.flatnonzero(free_dependence[rows].any(axis=0) | (np.abs(prior_rows) > 0).any(axis=0))
-    if active.size == 0:
-        return IKResult(model.expand(start), start, initial_error, initial_error, 0, True)
+    return expansion, prior_rows, prior_offsets, active
 
+
+def _least_squares_problem(
+    model: HandModel,
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    observed: np.ndarray,
+    start: np.ndarray,
+    active: np.ndarray,
+    moving_weights: np.ndarray,
+    rows: np.ndarray,
+    expansion: np.ndarray,
+    prior_rows: np.ndarray,
+    prior_offsets: np.ndarray,
+) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """The residual and Jacobian functions of the active angles for scipy's ``least_squares`` (see :func:`ik_lm`).
+
+    Both evaluate the fingers' forward kinematics and its Jacobian once per point ``x`` (a one-entry cache).
+    """
     # Palm-frame targets of the used moving keypoints: R^T (y - T) for row vectors is (y - T) @ R.
     targets = ((observed[_MOVING_KEYPOINTS].reshape(15, 3) - translation) @ rotation)[rows]
     row_scale = np.sqrt(moving_weights[rows])[:, None]
@@ -293,28 +379,4 @@ def ik_lm(
         evaluate(x)
         return cache["jacobian"]
 
-    # Imported here, not at module level: scipy.optimize takes ~0.3 s to import, a third of the start-up of every
-    # `mvcap process`, and the default pipeline (GA) does not need it.
-    from scipy.optimize import least_squares
-
-    limits = model.free_limits[active]
-    solution = least_squares(
-        residuals,
-        start[active],
-        jac=jacobian,
-        bounds=(limits[:, 0], limits[:, 1]),
-        method="trf",
-        ftol=ftol,
-        xtol=1e-12,
-        gtol=1e-12,
-        max_nfev=max_nfev,
-    )
-    free = start.copy()
-    free[active] = np.clip(solution.x, limits[:, 0], limits[:, 1])
-    final_error = error_of(free)
-    converged = bool(solution.status > 0)
-    # trf starts from a point moved strictly inside the bounds, so it can end marginally worse than a
-    # start that was already optimal on a bound.
-    if not final_error <= initial_error:  # also catches NaN
-        return IKResult(model.expand(start), start, initial_error, initial_error, int(solution.nfev), converged)
-    return IKResult(model.expand(free), free, final_error, initial_error, int(solution.nfev), converged)
+    return residuals, jacobian

@@ -43,6 +43,8 @@ from typing import Literal
 
 import numpy as np
 
+from mvcap.hand.errors import HandError
+
 __all__ = [
     "ABDUCTION_SIGN",
     "BONES",
@@ -204,15 +206,15 @@ class HandModel:
 
     def __post_init__(self) -> None:
         if self.side not in ("right", "left"):
-            raise ValueError(f"side must be 'right' or 'left', got {self.side!r}")
+            raise HandError(f"side must be 'right' or 'left', got {self.side!r}")
         for name, shape in (("palm", (6, 3)), ("segments", (5, 3)), ("base_rotations", (5, 3, 3))):
             value = np.array(getattr(self, name), dtype=np.float64)
             if value.shape != shape or not np.all(np.isfinite(value)):
-                raise ValueError(f"HandModel.{name} must be a finite array of shape {shape}")
+                raise HandError(f"HandModel.{name} must be a finite array of shape {shape}")
             value.setflags(write=False)
             object.__setattr__(self, name, value)
         if np.any(self.segments <= 0):
-            raise ValueError("HandModel.segments must be positive lengths")
+            raise HandError("HandModel.segments must be positive lengths")
 
     @classmethod
     def default(cls, side: Literal["right", "left"] = "right", scale: float = 1.0) -> HandModel:
@@ -222,7 +224,7 @@ class HandModel:
     def scaled(self, factor: float) -> HandModel:
         """The same hand with every length multiplied by ``factor``."""
         if not factor > 0:
-            raise ValueError(f"scale factor must be positive, got {factor}")
+            raise HandError(f"scale factor must be positive, got {factor}")
         return self.replace(palm=self.palm * factor, segments=self.segments * factor)
 
     def replace(self, **changes: object) -> HandModel:
@@ -387,7 +389,7 @@ def forward_kinematics(
     """
     angles = np.asarray(angles, dtype=np.float64)
     if angles.shape[-1] != N_JOINTS:
-        raise ValueError(f"angles must have {N_JOINTS} values on the last axis, got shape {angles.shape}")
+        raise HandError(f"angles must have {N_JOINTS} values on the last axis, got shape {angles.shape}")
     fingers = finger_forward_kinematics(model, angles.reshape(angles.shape[:-1] + (5, 4)))
     keypoints = np.empty(angles.shape[:-1] + (N_KEYPOINTS, 3))
     keypoints[..., PALM_KEYPOINTS, :] = model.palm_points

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvcap.geometry.rigid import observation_weights
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import FINGER_KEYPOINTS, N_KEYPOINTS, HandModel, forward_kinematics
 
 __all__ = [
@@ -55,9 +56,9 @@ CHAIN_DEPENDENCE = np.array([[1, 1, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1]], dtype=bo
 
 def _check_hand_inputs(observed: np.ndarray, angles: np.ndarray) -> None:
     if observed.shape[-2:] != (N_KEYPOINTS, 3):
-        raise ValueError(f"observed keypoints must have shape (..., {N_KEYPOINTS}, 3), got {observed.shape}")
+        raise HandError(f"observed keypoints must have shape (..., {N_KEYPOINTS}, 3), got {observed.shape}")
     if angles.shape[-1:] != (20,):
-        raise ValueError(f"joint angles must have shape (..., 20), got {angles.shape}")
+        raise HandError(f"joint angles must have shape (..., 20), got {angles.shape}")
 
 
 def hand_residuals(
@@ -155,7 +156,7 @@ def hand_error(
     error = np.einsum("...k,...k->...", used_weights, squares)
     if prior_weights is not None:
         if prior_mean is None:
-            raise ValueError("prior_weights need prior_mean")
+            raise HandError("prior_weights need prior_mean")
         error = error + np.einsum("...j,...j->...", prior_weights, (np.asarray(angles) - prior_mean) ** 2)
     return error
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from mvcap.geometry.pose import LmsResult, PoseError, lms_rigid
 from mvcap.geometry.rigid import fit_rigid
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import N_KEYPOINTS, HandModel, forward_kinematics
 
 __all__ = [
@@ -65,7 +66,7 @@ def ls_palm_pose(
     """
     observed = np.asarray(observed, dtype=np.float64)
     if observed.shape[-2:] != (N_KEYPOINTS, 3):
-        raise ValueError(f"observed keypoints must have shape (..., {N_KEYPOINTS}, 3), got {observed.shape}")
+        raise HandError(f"observed keypoints must have shape (..., {N_KEYPOINTS}, 3), got {observed.shape}")
     return fit_rigid(forward_kinematics(model, angles), observed, weights)
 
 
