@@ -325,21 +325,20 @@ def _genetic_search(
     ratio, seed_codes, prior, prior_weights, radius2, bits, population, generations, patience, elite,
     crossover_rate, mutation_rate, seed, genes_per_finger,
 ):  # pragma: no cover - compiled; exercised through ik_ga
+    """The GA of every finger in turn (see :func:`ik_ga`).
+
+    Returns the best levels (5, 4), their fitness (5,), the best seed's fitness (5,), the generations run
+    (5,) and the number of evaluations.
+    """
     n_levels = 1 << bits
     code_mask = n_levels - 1
     log_keep = np.log(1.0 - mutation_rate) if mutation_rate < 1.0 else -1e300
-    n_seeds = seed_codes.shape[0]
     best_levels = np.zeros((5, 4), dtype=np.int64)
     best_fitness = np.zeros(5)
     seed_fitness = np.zeros(5)
     generations_run = np.zeros(5, dtype=np.int64)
     evaluations = 0
-    state = np.empty(1, dtype=np.uint64)
-    # splitmix64 of the seed: a good non-zero starting state for xorshift even for seeds 0, 1, 2, ...
-    z = seed + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    state[0] = (z ^ (z >> np.uint64(31))) | np.uint64(1)
+    state = _seeded_state(seed)
 
     cos_table = np.empty((4, n_levels))
     sin_table = np.empty((4, n_levels))
@@ -350,22 +349,9 @@ def _genetic_search(
     following_fitness = np.empty(population)
     for finger in range(5):
         genes = n_genes[finger]
-        for gene in range(4):
-            low, high = limits[finger, gene, 0], limits[finger, gene, 1]
-            for level in range(n_levels):
-                angle_table[gene, level] = low + (high - low) * level / code_mask
-        for level in range(n_levels):
-            cos_table[0, level] = np.cos(angle_table[0, level])
-            sin_table[0, level] = np.sin(angle_table[0, level])
-            signed = abduction_sign[finger] * angle_table[1, level]
-            cos_table[1, level] = np.cos(signed)
-            sin_table[1, level] = np.sin(signed)
-            cos_table[2, level] = np.cos(angle_table[2, level])
-            sin_table[2, level] = np.sin(angle_table[2, level])
-            distal = ratio * angle_table[2, level] if (coupled and finger > 0) else angle_table[3, level]
-            cos_table[3, level] = np.cos(distal)
-            sin_table[3, level] = np.sin(distal)
         finger_coupled = coupled and finger > 0
+        _tabulate(limits[finger], abduction_sign[finger], ratio, finger_coupled, code_mask, angle_table, cos_table,
+                  sin_table)
         base = bases[finger]
         rotation = base_rotations[finger]
         lengths = segments[finger]
@@ -374,54 +360,18 @@ def _genetic_search(
         mean = prior[finger]
         prior_weight = prior_weights[finger]
 
-        for i in range(population):
-            for gene in range(4):
-                if i < n_seeds:
-                    current[i, gene] = seed_codes[i, finger, gene]
-                elif gene < genes:
-                    current[i, gene] = int(_next(state) & np.uint64(code_mask))
-                else:
-                    current[i, gene] = 0
-            fitness[i] = _finger_fitness(current[i], genes, cos_table, sin_table, angle_table, finger_coupled,
-                                         ratio, base, rotation, lengths, mirror, target, weight, radius2, mean,
-                                         prior_weight)
+        seed_fitness[finger] = _initial_population(
+            current, fitness, seed_codes, finger, genes, code_mask, state, cos_table, sin_table, angle_table,
+            finger_coupled, ratio, base, rotation, lengths, mirror, target, weight, radius2, mean, prior_weight)
         evaluations += population
-        best_seed = fitness[0]
-        for i in range(1, n_seeds):
-            best_seed = min(best_seed, fitness[i])
-        seed_fitness[finger] = best_seed
 
         stalled = 0
         best = fitness.min()
         run = 0
         while run < generations and stalled < patience:
-            order = np.argsort(fitness, kind="mergesort")  # stable: ties keep the lower index
-            for i in range(elite):
-                following[i] = current[order[i]]
-                following_fitness[i] = fitness[order[i]]
-            for i in range(elite, population):
-                first = _below(state, population)
-                other = _below(state, population)
-                mother = first if fitness[first] <= fitness[other] else other
-                first = _below(state, population)
-                other = _below(state, population)
-                father = first if fitness[first] <= fitness[other] else other
-                crossover = _uniform(state) < crossover_rate
-                for gene in range(genes):
-                    code = current[mother, gene]
-                    if crossover:
-                        mask = int(_next(state) & np.uint64(code_mask))
-                        code = (code & mask) | (current[father, gene] & ~mask & code_mask)
-                    following[i, gene] = code
-                # Bit-flip mutation with probability mutation_rate per bit: jump straight to the next flipped
-                # bit (geometric gaps) instead of drawing a number for every bit.
-                position = _geometric_gap(state, log_keep)
-                while position < genes * bits:
-                    following[i, position // bits] ^= 1 << (position % bits)
-                    position += 1 + _geometric_gap(state, log_keep)
-                following_fitness[i] = _finger_fitness(
-                    following[i], genes, cos_table, sin_table, angle_table, finger_coupled, ratio, base, rotation,
-                    lengths, mirror, target, weight, radius2, mean, prior_weight)
+            _breed(current, fitness, following, following_fitness, elite, genes, bits, code_mask, crossover_rate,
+                   log_keep, state, cos_table, sin_table, angle_table, finger_coupled, ratio, base, rotation, lengths,
+                   mirror, target, weight, radius2, mean, prior_weight)
             evaluations += population - elite
             current, following = following, current
             fitness, following_fitness = following_fitness, fitness
@@ -438,3 +388,113 @@ def _genetic_search(
         for gene in range(4):
             best_levels[finger, gene] = _gray_to_level(current[winner, gene]) if gene < genes else 0
     return best_levels, best_fitness, seed_fitness, generations_run, evaluations
+
+
+@numba.njit(cache=True, inline="always")
+def _seeded_state(seed):  # pragma: no cover - compiled
+    """A one-element xorshift64* state from the seed (uint64) by splitmix64.
+
+    splitmix64 gives a good non-zero starting state for xorshift even for seeds 0, 1, 2, ...
+    """
+    state = np.empty(1, dtype=np.uint64)
+    z = seed + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    state[0] = (z ^ (z >> np.uint64(31))) | np.uint64(1)
+    return state
+
+
+@numba.njit(cache=True, inline="always")
+def _tabulate(
+    limits, sign, ratio, finger_coupled, code_mask, angle_table, cos_table, sin_table
+):  # pragma: no cover - compiled
+    """Fill one finger's tables (4, levels): each gene level's angle, and the cosine and sine the chain uses.
+
+    ``limits`` (4, 2) are the finger's joint limits and ``sign`` its abduction sign, applied in the
+    abduction's cosine and sine; with ``finger_coupled`` the distal tables hold the DIP at ``ratio`` times
+    each PIP level's angle.
+    """
+    n_levels = angle_table.shape[1]
+    for gene in range(4):
+        low, high = limits[gene, 0], limits[gene, 1]
+        for level in range(n_levels):
+            angle_table[gene, level] = low + (high - low) * level / code_mask
+    for level in range(n_levels):
+        cos_table[0, level] = np.cos(angle_table[0, level])
+        sin_table[0, level] = np.sin(angle_table[0, level])
+        signed = sign * angle_table[1, level]
+        cos_table[1, level] = np.cos(signed)
+        sin_table[1, level] = np.sin(signed)
+        cos_table[2, level] = np.cos(angle_table[2, level])
+        sin_table[2, level] = np.sin(angle_table[2, level])
+        distal = ratio * angle_table[2, level] if finger_coupled else angle_table[3, level]
+        cos_table[3, level] = np.cos(distal)
+        sin_table[3, level] = np.sin(distal)
+
+
+@numba.njit(cache=True, inline="always")
+def _initial_population(
+    current, fitness, seed_codes, finger, genes, code_mask, state, cos_table, sin_table, angle_table, finger_coupled,
+    ratio, base, rotation, lengths, mirror, target, weight, radius2, mean, prior_weight,
+):  # pragma: no cover - compiled
+    """Fill ``current`` (P, 4) with the seeds' codes, then random strings, and ``fitness`` (P,).
+
+    Returns the best seed's fitness.
+    """
+    n_seeds = seed_codes.shape[0]
+    for i in range(current.shape[0]):
+        for gene in range(4):
+            if i < n_seeds:
+                current[i, gene] = seed_codes[i, finger, gene]
+            elif gene < genes:
+                current[i, gene] = int(_next(state) & np.uint64(code_mask))
+            else:
+                current[i, gene] = 0
+        fitness[i] = _finger_fitness(current[i], genes, cos_table, sin_table, angle_table, finger_coupled,
+                                     ratio, base, rotation, lengths, mirror, target, weight, radius2, mean,
+                                     prior_weight)
+    best_seed = fitness[0]
+    for i in range(1, n_seeds):
+        best_seed = min(best_seed, fitness[i])
+    return best_seed
+
+
+@numba.njit(cache=True, inline="always")
+def _breed(
+    current, fitness, following, following_fitness, elite, genes, bits, code_mask, crossover_rate, log_keep, state,
+    cos_table, sin_table, angle_table, finger_coupled, ratio, base, rotation, lengths, mirror, target, weight,
+    radius2, mean, prior_weight,
+):  # pragma: no cover - compiled
+    """One generation: ``following`` (P, 4) and ``following_fitness`` (P,) from ``current`` and ``fitness``.
+
+    The ``elite`` best are copied; every other child comes from two binary tournaments, uniform crossover
+    (with probability ``crossover_rate``) and bit-flip mutation.
+    """
+    population = current.shape[0]
+    order = np.argsort(fitness, kind="mergesort")  # stable: ties keep the lower index
+    for i in range(elite):
+        following[i] = current[order[i]]
+        following_fitness[i] = fitness[order[i]]
+    for i in range(elite, population):
+        first = _below(state, population)
+        other = _below(state, population)
+        mother = first if fitness[first] <= fitness[other] else other
+        first = _below(state, population)
+        other = _below(state, population)
+        father = first if fitness[first] <= fitness[other] else other
+        crossover = _uniform(state) < crossover_rate
+        for gene in range(genes):
+            code = current[mother, gene]
+            if crossover:
+                mask = int(_next(state) & np.uint64(code_mask))
+                code = (code & mask) | (current[father, gene] & ~mask & code_mask)
+            following[i, gene] = code
+        # Bit-flip mutation with probability mutation_rate per bit: jump straight to the next flipped
+        # bit (geometric gaps) instead of drawing a number for every bit.
+        position = _geometric_gap(state, log_keep)
+        while position < genes * bits:
+            following[i, position // bits] ^= 1 << (position % bits)
+            position += 1 + _geometric_gap(state, log_keep)
+        following_fitness[i] = _finger_fitness(
+            following[i], genes, cos_table, sin_table, angle_table, finger_coupled, ratio, base, rotation,
+            lengths, mirror, target, weight, radius2, mean, prior_weight)
