@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import (
     BONES,
     DIP_PIP_RATIO,
@@ -22,6 +23,7 @@ from mvcap.hand.model import (
     forward_kinematics,
     within_limits,
 )
+from mvcap.hand.objective import hand_error
 
 MODEL = HandModel.default()
 
@@ -159,6 +161,15 @@ def test_scaling_and_serialisation():
         MODEL.scaled(0)
     with pytest.raises(ValueError, match="segments"):
         MODEL.replace(segments=np.zeros((5, 2)))
+
+
+def test_invalid_arguments_raise_hand_errors():
+    with pytest.raises(HandError, match="side must be 'right' or 'left'"):
+        HandModel(side="middle")
+    with pytest.raises(HandError, match="20 values on the last axis"):
+        forward_kinematics(MODEL, np.zeros(19))
+    with pytest.raises(HandError, match=r"observed keypoints must have shape \(\.\.\., 21, 3\)"):
+        hand_error(MODEL, np.eye(3), np.zeros(3), np.zeros(20), np.zeros((20, 3)))
 
 
 def test_limits_helpers():

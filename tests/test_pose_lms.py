@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvcap.geometry.pose import PoseError, fit_rigid_triples, haralick_pose, lms_pose_2d, lms_rigid, required_subsets
-from mvcap.geometry.rigid import fit_rigid
+from mvcap.geometry.pose import PoseError, haralick_pose, lms_pose_2d, lms_rigid, required_subsets
 from mvcap.hand.model import JOINT_LIMITS, PALM_KEYPOINTS, HandModel, forward_kinematics
 from mvcap.hand.palm_pose import lms_palm_pose, ls_palm_pose
 from mvcap.sim.simulate import WORKSPACE_CENTER, make_rig
@@ -37,18 +36,6 @@ def with_gross_outliers(points: np.ndarray, fraction: float, rng: np.random.Gene
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     corrupted[chosen] += directions * rng.uniform(0.03, 0.10, (chosen.size, 1))
     return corrupted
-
-
-def test_triple_fits_equal_the_svd_solution():
-    rng = np.random.default_rng(0)
-    model = rng.normal(size=(300, 3, 3))
-    rotation = Rotation.random(300, random_state=0).as_matrix()
-    observed = np.einsum("sij,snj->sni", rotation, model) + rng.normal(size=(300, 1, 3))
-    observed += rng.normal(0.0, 0.3, observed.shape)  # far from exact, so the LS optimum is non-trivial
-    fast_rotation, fast_translation = fit_rigid_triples(model, observed)
-    svd_rotation, svd_translation = fit_rigid(model, observed)
-    np.testing.assert_allclose(fast_rotation.transpose(2, 0, 1), svd_rotation, atol=1e-12)
-    np.testing.assert_allclose(fast_translation.T, svd_translation, atol=1e-12)
 
 
 def test_subset_count_formula_and_exhaustive_cap():

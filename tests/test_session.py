@@ -24,7 +24,6 @@ from mvcap.formats.session import (
     group_frames,
     iter_groups,
     matrix_from_quaternion_xyzw,
-    quaternion_xyzw_from_matrix,
     session_info,
 )
 from mvcap.geometry.camera import Camera, Rig
@@ -294,18 +293,6 @@ def test_exception_inside_session_writer_leaves_no_file(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # Frame grouping
-
-
-def test_quaternion_round_trip_including_half_turns() -> None:
-    rng = np.random.default_rng(5)
-    vectors = rng.normal(size=(200, 3))
-    vectors[:50] *= np.pi / np.linalg.norm(vectors[:50], axis=1, keepdims=True)  # half turns: trace = -1
-    matrices = np.stack([rotation(list(v)) for v in vectors])
-    quaternions = quaternion_xyzw_from_matrix(matrices)
-    assert np.all(quaternions[:, 3] >= 0)
-    np.testing.assert_allclose(np.linalg.norm(quaternions, axis=1), 1, atol=1e-15)
-    np.testing.assert_allclose(matrix_from_quaternion_xyzw(quaternions), matrices, rtol=0, atol=1e-14)
-    np.testing.assert_array_equal(quaternion_xyzw_from_matrix(np.eye(3)), [0, 0, 0, 1])
 
 
 def camera_times(

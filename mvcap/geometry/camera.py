@@ -166,6 +166,13 @@ class Camera:
         References
         ----------
         OpenCV, "Camera Calibration and 3D Reconstruction", ``cv::projectPoints`` model.
+
+        Examples
+        --------
+        >>> camera = Camera("cam0", (640, 480), K=[[500, 0, 320], [0, 500, 240], [0, 0, 1]], dist=[0, 0, 0, 0])
+        >>> camera.project(np.array([[0.1, -0.05, 1.0], [0.0, 0.0, -1.0]]))  # the second point is behind
+        array([[370., 215.],
+               [ nan,  nan]])
         """
         xc = self.world_to_camera(points)
         z = xc[..., 2]

@@ -107,6 +107,18 @@ def fit_rigid(
     IEEE Trans. PAMI 13(4):376-380, 1991 (the sign correction ``d``).
     K. S. Arun, T. S. Huang and S. D. Blostein, "Least-squares fitting of two 3-D point sets", IEEE
     Trans. PAMI 9(5):698-700, 1987.
+
+    Examples
+    --------
+    >>> c, s = np.cos(0.5), np.sin(0.5)
+    >>> rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # 0.5 rad about z
+    >>> model = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]])
+    >>> observed = model @ rotation.T + [0.5, -0.2, 1.0]
+    >>> R, T = fit_rigid(model, observed)
+    >>> bool(np.allclose(R, rotation)), bool(np.allclose(T, [0.5, -0.2, 1.0]))
+    (True, True)
+    >>> fit_rigid(model[:2], observed[:2])[1]  # two points do not fix a rotation
+    array([nan, nan, nan])
     """
     # Long: mostly the docstring; the body is one vectorised Kabsch/Umeyama solution.
     model = np.asarray(model, dtype=np.float64)
@@ -257,7 +269,15 @@ def fit_rigid_triples(model: np.ndarray, observed: np.ndarray) -> tuple[np.ndarr
 
 
 def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
-    """Nearest rotation (Frobenius norm) to a 3x3 matrix: the chordal L2 mean when given a sum."""
+    """Nearest rotation (Frobenius norm) to a 3x3 matrix: the chordal L2 mean when given a sum.
+
+    Examples
+    --------
+    >>> nearest_rotation(np.diag([2.0, 2.0, 2.0]))
+    array([[1., 0., 0.],
+           [0., 1., 0.],
+           [0., 0., 1.]])
+    """
     u, _, vt = np.linalg.svd(matrix)
     fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
     return u @ fix @ vt

@@ -35,6 +35,15 @@ def quaternion_xyzw_from_matrix(rotation: np.ndarray) -> np.ndarray:
     ----------
     S. W. Shepperd, "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978: use
     the largest of the four squared components, so the division is always well conditioned.
+
+    Examples
+    --------
+    >>> quaternion_xyzw_from_matrix(np.eye(3))
+    array([0., 0., 0., 1.])
+    >>> turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    >>> np.round(quaternion_xyzw_from_matrix(np.stack([np.eye(3), turn])), 6)
+    array([[0.      , 0.      , 0.      , 1.      ],
+           [0.      , 0.      , 0.707107, 0.707107]])
     """
     m = np.asarray(rotation, dtype=np.float64)
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
@@ -75,6 +84,13 @@ def matrix_from_quaternion_xyzw(quaternion: np.ndarray) -> np.ndarray:
     Returns
     -------
     rotation : array, shape (..., 3, 3)
+
+    Examples
+    --------
+    >>> np.round(matrix_from_quaternion_xyzw([0.0, 0.0, 1.0, 1.0]), 6) + 0.0  # 90 degrees about z (+ 0.0: no -0)
+    array([[ 0., -1.,  0.],
+           [ 1.,  0.,  0.],
+           [ 0.,  0.,  1.]])
     """
     q = np.asarray(quaternion, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -119,6 +119,20 @@ def triangulate_dlt(
     ----------
     R. Hartley and A. Zisserman, *Multiple View Geometry in Computer Vision*, 2nd ed., Cambridge
     University Press, 2004, Sec. 12.2 (linear triangulation) and Sec. 4.4 (normalisation).
+
+    Examples
+    --------
+    Two cameras 20 cm apart, normalised coordinates of one point:
+
+    >>> projections = np.array([np.hstack([np.eye(3), np.zeros((3, 1))]),
+    ...                         np.hstack([np.eye(3), [[-0.2], [0.0], [0.0]]])])
+    >>> point = np.array([0.1, 0.05, 1.0])
+    >>> homogeneous = projections @ np.append(point, 1.0)
+    >>> xy = homogeneous[:, :2] / homogeneous[:, 2:]
+    >>> bool(np.allclose(triangulate_dlt(projections, xy), point))
+    True
+    >>> triangulate_dlt(projections, np.array([xy[0], [np.nan, np.nan]]))  # one usable view
+    array([nan, nan, nan])
     """
     projections = np.asarray(projections, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)

@@ -5,6 +5,8 @@
 - :mod:`~mvcap.hand.palm_pose`: G(theta), the palm pose by least squares or Least Median of Squares.
 - :mod:`~mvcap.hand.ik_ga`, :mod:`~mvcap.hand.ik_lm`: L(R, T), the joint angles by a genetic algorithm
   (the paper's) or Levenberg-Marquardt.
+- :mod:`~mvcap.hand.errors`: :class:`~mvcap.hand.errors.HandError` (an ``MvcapError`` and a ``ValueError``),
+  raised for an invalid model, hand state or solver option.
 
 May import: :mod:`mvcap.geometry` and the basics (errors, validate).
 
@@ -13,6 +15,7 @@ References
 Y. Wu and T. S. Huang, "Capturing Articulated Human Hand Motion: A Divide-and-Conquer Approach", ICCV 1999.
 """
 
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import (
     BONES,
     FINGERS,
@@ -33,6 +36,7 @@ __all__ = [
     "KEYPOINT_NAMES",
     "N_JOINTS",
     "N_KEYPOINTS",
+    "HandError",
     "HandModel",
     "forward_kinematics",
 ]

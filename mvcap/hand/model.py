@@ -386,6 +386,16 @@ def forward_kinematics(
     -------
     keypoints : array, shape (..., 21, 3)
         Palm frame, or world frame when a pose is given, metres.
+
+    Examples
+    --------
+    >>> model = HandModel.default()
+    >>> rest = forward_kinematics(model, np.zeros(20))
+    >>> rest.shape
+    (21, 3)
+    >>> moved = forward_kinematics(model, np.zeros(20), np.eye(3), [0.0, 0.0, 0.5])  # 0.5 m along z
+    >>> bool(np.allclose(moved - rest, [0.0, 0.0, 0.5]))
+    True
     """
     angles = np.asarray(angles, dtype=np.float64)
     if angles.shape[-1] != N_JOINTS:

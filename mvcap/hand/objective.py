@@ -143,6 +143,19 @@ def hand_error(
         ``e`` in m^2; NaN if the hand state itself is NaN (for example the pose of a degenerate palm
         fit).
 
+    Examples
+    --------
+    >>> from mvcap.hand.model import forward_kinematics
+    >>> model = HandModel.default()
+    >>> observed = forward_kinematics(model, np.zeros(20), np.eye(3), np.zeros(3))
+    >>> float(hand_error(model, np.eye(3), np.zeros(3), np.zeros(20), observed))
+    0.0
+    >>> observed[20] += [0.0, 0.0, 0.1]  # the pinky tip 10 cm off
+    >>> round(float(hand_error(model, np.eye(3), np.zeros(3), np.zeros(20), observed)), 6)
+    0.01
+    >>> round(float(hand_error(model, np.eye(3), np.zeros(3), np.zeros(20), observed, radius=0.02)), 6)
+    0.0004
+
     References
     ----------
     Wu & Huang 1999, eqs. (10)-(11); the truncated square is the robust cost of Blake & Zisserman,
