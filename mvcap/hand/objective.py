@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvcap.geometry.rigid import observation_weights
+from mvcap.hand.errors import HandError
 from mvcap.hand.model import FINGER_KEYPOINTS, N_KEYPOINTS, HandModel, forward_kinematics
 
 __all__ = [
@@ -55,9 +56,9 @@ CHAIN_DEPENDENCE = np.array([[1, 1, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1]], dtype=bo
 
 def _check_hand_inputs(observed: np.ndarray, angles: np.ndarray) -> None:
     if observed.shape[-2:] != (N_KEYPOINTS, 3):
-        raise ValueError(f"observed keypoints must have shape (..., {N_KEYPOINTS}, 3), got {observed.shape}")
+        raise HandError(f"observed keypoints must have shape (..., {N_KEYPOINTS}, 3), got {observed.shape}")
     if angles.shape[-1:] != (20,):
-        raise ValueError(f"joint angles must have shape (..., 20), got {angles.shape}")
+        raise HandError(f"joint angles must have shape (..., 20), got {angles.shape}")
 
 
 def hand_residuals(
@@ -142,6 +143,19 @@ def hand_error(
         ``e`` in m^2; NaN if the hand state itself is NaN (for example the pose of a degenerate palm
         fit).
 
+    Examples
+    --------
+    >>> from mvcap.hand.model import forward_kinematics
+    >>> model = HandModel.default()
+    >>> observed = forward_kinematics(model, np.zeros(20), np.eye(3), np.zeros(3))
+    >>> float(hand_error(model, np.eye(3), np.zeros(3), np.zeros(20), observed))
+    0.0
+    >>> observed[20] += [0.0, 0.0, 0.1]  # the pinky tip 10 cm off
+    >>> round(float(hand_error(model, np.eye(3), np.zeros(3), np.zeros(20), observed)), 6)
+    0.01
+    >>> round(float(hand_error(model, np.eye(3), np.zeros(3), np.zeros(20), observed, radius=0.02)), 6)
+    0.0004
+
     References
     ----------
     Wu & Huang 1999, eqs. (10)-(11); the truncated square is the robust cost of Blake & Zisserman,
@@ -155,7 +169,7 @@ def hand_error(
     error = np.einsum("...k,...k->...", used_weights, squares)
     if prior_weights is not None:
         if prior_mean is None:
-            raise ValueError("prior_weights need prior_mean")
+            raise HandError("prior_weights need prior_mean")
         error = error + np.einsum("...j,...j->...", prior_weights, (np.asarray(angles) - prior_mean) ** 2)
     return error
 
