@@ -100,3 +100,20 @@ def test_no_import_cycles() -> None:
 def test_no_module_past_a_thousand_lines(path: Path) -> None:
     n_lines = len(path.read_text().splitlines())
     assert n_lines <= MAX_LINES, f"{path.relative_to(PACKAGE)}: {n_lines} lines (split it into named parts)"
+
+
+def test_notebook_entry_points_import_from_the_package() -> None:
+    import mvcap
+
+    for name in mvcap.__all__:
+        assert getattr(mvcap, name) is not None, name
+    assert {"Session", "load_rig", "load_pipeline", "process_session", "calibrate_boards", "HandModel",
+            "forward_kinematics"} <= set(mvcap.__all__)
+
+
+def test_the_wheel_lists_every_sub_package() -> None:
+    import tomllib
+
+    listed = set(tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {".".join(("mvcap", *p.parent.relative_to(PACKAGE).parts)) for p in PACKAGE.rglob("__init__.py")}
+    assert listed - {"mvcap.default_pipelines"} == folders

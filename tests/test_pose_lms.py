@@ -225,3 +225,16 @@ def test_lms_pose_2d_single_and_multi_view_with_30_percent_outliers():
     assert np.all(np.isnan(lms_pose_2d(model, rig, sparse).rotation))
     with pytest.raises(PoseError, match="pixels"):
         lms_pose_2d(model, rig, pixels[0])
+
+
+def test_a_failed_fit_is_falsy_and_says_why() -> None:
+    rng = np.random.default_rng(3)
+    model = rng.normal(size=(8, 3))
+    found = lms_rigid(model, model + 0.1, seed=0)
+    assert found and found.failure is None
+    too_few = lms_rigid(model[:2], model[:2], seed=0)
+    assert not too_few and too_few.failure == "2 usable correspondences (need 3)"
+    assert np.isnan(too_few.rotation).all()
+    line = np.outer(np.arange(6.0), [1.0, 2.0, 3.0])
+    collinear = lms_rigid(line, line + 1.0, seed=0)
+    assert not collinear and "collinear" in collinear.failure

@@ -72,6 +72,9 @@ class LmsResult:
         Square root of the least median of squared residuals, same unit as ``scale``.
     n_subsets : int
         Number of minimal subsets evaluated.
+    failure : str or None
+        Why there is no pose (the pose is then NaN), None when there is one. A failed result is falsy, so
+        ``if not result: ... result.failure`` is the test (as scikit-image's ``FailedEstimation``).
     """
 
     rotation: np.ndarray
@@ -80,9 +83,17 @@ class LmsResult:
     scale: float
     median_residual: float
     n_subsets: int
+    failure: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.failure is None and not np.all(np.isfinite(self.rotation)):
+            self.failure = "the inliers of the best subset are degenerate (collinear) for the refit"
+
+    def __bool__(self) -> bool:
+        return self.failure is None
 
 
-def _failed(inlier_shape: tuple[int, ...], n_subsets: int = 0) -> LmsResult:
+def _failed(inlier_shape: tuple[int, ...], failure: str, n_subsets: int = 0) -> LmsResult:
     return LmsResult(
         rotation=np.full((3, 3), np.nan),
         translation=np.full(3, np.nan),
@@ -90,6 +101,7 @@ def _failed(inlier_shape: tuple[int, ...], n_subsets: int = 0) -> LmsResult:
         scale=float("nan"),
         median_residual=float("nan"),
         n_subsets=n_subsets,
+        failure=failure,
     )
 
 
@@ -310,11 +322,11 @@ def lms_rigid(
     p = 3
     count = n_subsets if n_subsets is not None else required_subsets(outlier_fraction, confidence, p)
     if usable.size < p:
-        return _failed((n_points,))
+        return _failed((n_points,), f"{usable.size} usable correspondences (need {p})")
     model_used, observed_used = model[usable], observed[usable]
     subsets = _draw_subsets(model_used, np.arange(usable.size), p, count, np.random.default_rng(seed))
     if subsets.shape[0] == 0:
-        return _failed((n_points,))
+        return _failed((n_points,), "every subset of the usable points is collinear")
     squared, medians = _triple_squared_residuals(model_used, observed_used, subsets)
     best = int(np.argmin(medians))
 
@@ -673,18 +685,18 @@ def lms_pose_2d(
     p = 4
     count = n_subsets if n_subsets is not None else required_subsets(outlier_fraction, confidence, p)
     if cam_of.size < p:
-        return _failed(inlier_shape)
+        return _failed(inlier_shape, f"{cam_of.size} usable image observations (need {p})")
     rays, origins, observed, depths = _observation_rays(model, cameras, pixels, usable, cam_of, point_of)
 
     subsets = _draw_subsets(model, point_of, p, count, np.random.default_rng(seed))
     if subsets.shape[0] == 0:
-        return _failed(inlier_shape)
+        return _failed(inlier_shape, "every subset of the usable points is collinear")
     rotation, translation, squared, medians = _subset_squared_reprojections(
         model, cameras, observed, cam_of, point_of, rays, origins, depths, subsets, tol, max_iterations
     )
     best = int(np.argmin(medians))
     if not np.isfinite(medians[best]):
-        return _failed(inlier_shape, int(subsets.shape[0]))
+        return _failed(inlier_shape, "no subset gave a pose (every 4-point fit failed)", int(subsets.shape[0]))
 
     scale = _robust_scale(float(medians[best]), cam_of.size, p, 1.0)
     keep = np.sqrt(squared[best]) <= cutoff * scale

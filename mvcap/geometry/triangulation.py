@@ -134,6 +134,7 @@ def triangulate_dlt(
     >>> triangulate_dlt(projections, np.array([xy[0], [np.nan, np.nan]]))  # one usable view
     array([nan, nan, nan])
     """
+    # Long: the docstring (the method, shapes, an example); the body is short.
     projections = np.asarray(projections, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
     if projections.ndim != 3 or projections.shape[1:] != (3, 4):

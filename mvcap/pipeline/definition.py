@@ -7,6 +7,7 @@ manifest, so a run is up to date only for the same definition (docs/run-format.m
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -44,12 +45,22 @@ __all__ = [
     "with_overrides",
 ]
 
-PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+def _shipped_pipelines_dir() -> Path:
+    """The folder of the shipped pipeline definitions.
+
+    The checkout's ``pipelines/`` is the source; the wheel installs it as the package ``mvcap.default_pipelines``
+    (``package-dir`` in pyproject.toml), which an editable install maps back to the checkout. A source tree on
+    ``PYTHONPATH`` without an install has only the folder.
+    """
+    spec = importlib.util.find_spec("mvcap.default_pipelines")
+    if spec is not None and spec.submodule_search_locations:
+        return Path(next(iter(spec.submodule_search_locations)))
+    return Path(__file__).resolve().parents[2] / "pipelines"
 
 
+#: The shipped pipelines: the default, and the one with the hand detector (for sessions of images only).
+PIPELINES_DIR = _shipped_pipelines_dir()
 DEFAULT_PIPELINE = PIPELINES_DIR / "hand_multicam.yaml"
-
-
 VIDEO_PIPELINE = PIPELINES_DIR / "hand_video.yaml"
 
 

@@ -120,7 +120,7 @@ def simulate_session(
         The hand; ``HandModel.default(config.side, config.hand_scale)`` by default. Its side must
         equal ``config.side``.
     extra_metadata : dict of str to str, optional
-        More ``mvcap.formats.session`` metadata entries (e.g. ``command``, the command line); they cannot
+        More ``mvcap.session`` metadata entries (e.g. ``command``, the command line); they cannot
         replace the generator's own entries.
 
     Returns
@@ -132,7 +132,7 @@ def simulate_session(
     Written: the rig at :data:`~mvcap.sim.detections.EPOCH_NS`; per frame and camera, in capture-time order
     per camera, the optional JPEG image, the 2D keypoints and their detection truth, all stamped with that
     camera's capture time; per frame the ground truth (keypoints, palm pose, joint angles) stamped
-    with the nominal frame time. Metadata ``mvcap.formats.session`` holds the generator, the mvcap version,
+    with the nominal frame time. Metadata ``mvcap.session`` holds the generator, the mvcap version,
     the configuration as JSON, the seed, the epoch, the hand model and the motion phases. Random
     streams: ``np.random.SeedSequence(config.seed).spawn(3)`` for motion, detections and image
     backgrounds, so turning images on or off does not change the keypoints.
@@ -178,7 +178,7 @@ def _session_inputs(config: SimulationConfig, rig: Rig | None, hand: HandModel |
 def _session_metadata(
     config: SimulationConfig, hand: HandModel, extra_metadata: dict[str, str] | None
 ) -> dict[str, str]:
-    """The ``mvcap.formats.session`` metadata: the generator's own entries, then ``extra_metadata``."""
+    """The ``mvcap.session`` metadata: the generator's own entries, then ``extra_metadata``."""
     from mvcap import __version__
 
     phases = motion_phases(config.n_frames, config.fps, config.motion)

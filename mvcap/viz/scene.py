@@ -255,6 +255,7 @@ def image_annotations(
     VizError
         For arrays of the wrong shape or an ``outlier`` mask that is not boolean.
     """
+    # Long: a 40-line docstring (every annotation and its colour); the body draws them in order.
     stamp = foxglove_timestamp(timestamp_ns)
     detected = foxglove_array(detected, (N_KEYPOINTS, 2), f"{camera}: detected keypoints")
     found = np.isfinite(detected).all(axis=1)

@@ -226,7 +226,7 @@ class AlternatingSolveStage(Stage):
             # first. It catches a frame whose start from t-1 leads into a wrong basin (many outliers left).
             palm = lms_rigid(model.palm_points, observed[PALM_KEYPOINTS], palm_weights,
                              seed=int(step_seeds[steps]), outlier_fraction=0.34)
-            if np.all(np.isfinite(palm.rotation)):
+            if palm:
                 fresh = self._iterate(problem, (palm.rotation, palm.translation, previous_angles), True,
                                       step_seeds[steps:])
                 if result is None or fresh.errors[-1] < result.errors[-1]:

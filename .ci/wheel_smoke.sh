@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# A real install, as a user gets it: build the sdist and the wheel, install the wheel into a fresh venv outside
+# the checkout, and run every command from a temporary folder (issue 12). Usage: .ci/wheel_smoke.sh [PYTHON]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${1:-python3}
+CHECKOUT=$PWD
+WORK=$(mktemp -d "${TMPDIR:-/tmp}/mvcap-wheel.XXXXXX")
+trap 'rm -rf "$WORK"' EXIT
+"$PYTHON" -m venv "$WORK/build-env"
+"$WORK/build-env/bin/python" -m pip install --quiet --upgrade pip build
+"$WORK/build-env/bin/python" -m build --quiet --sdist --wheel --outdir "$WORK/dist" "$CHECKOUT" >/dev/null
+ls "$WORK"/dist/mvcap-*.tar.gz "$WORK"/dist/mvcap-*.whl >/dev/null
+# The sdist must hold what the wheel is built from (pipelines/ included).
+tar -tzf "$WORK"/dist/mvcap-*.tar.gz | grep -q "/pipelines/hand_multicam.yaml"
+"$PYTHON" -m venv "$WORK/venv"
+"$WORK/venv/bin/python" -m pip install --quiet --upgrade pip
+"$WORK/venv/bin/python" -m pip install --quiet "$WORK"/dist/mvcap-*.whl
+mkdir "$WORK/run" && cd "$WORK/run"
+M="$WORK/venv/bin/mvcap"
+set -x
+"$M" --version
+"$M" simulate -o s.mcap --frames 20 --seed 1
+"$M" info s.mcap
+"$M" process s.mcap -o r
+"$M" replay r/run.mcap --stage ik -o r2
+"$M" diff r/run.mcap r2/run.mcap --topics '/solve/*' --atol 1e-9
+cp "$CHECKOUT/calib/sample_rig_truth.yaml" rig.yaml
+"$M" simulate-boards boards --rig rig.yaml --poses 12 --seed 3
+"$M" calibrate boards -o calib/rig.yaml --export-anipose anipose.toml
+"$M" import calib anipose.toml --unit m -o imported.yaml
+"$M" process s.mcap --calib imported.yaml -o r3
+set +x
+test -s r/hand.csv && test -s r3/hand.csv && test -s calib/rig.report.md
+# Nothing may be written into the checkout or need it: the install must not depend on it.
+[ -z "$(cd "$CHECKOUT" && git status --porcelain --untracked-files=all -- mvcap pipelines)" ]
+echo "wheel smoke test: passed (sdist and wheel built; simulate, info, process, replay, diff, simulate-boards, calibrate, import calib from an installed wheel)"
