@@ -23,6 +23,7 @@ __all__ = [
     "check_interval",
     "check_positive",
     "check_positive_integer",
+    "check_shape",
 ]
 
 
@@ -224,9 +225,10 @@ def check_greater_than(name: str, value: float, bound: float, error: type[MvcapE
 
 
 def as_float_array(
-    value: object, shape: tuple[int, ...], what: str, error: type[MvcapError] = MvcapError
+    value: object, shape: tuple[int, ...], what: str, error: type[MvcapError] = MvcapError, *,
+    allow_nan: bool = False,
 ) -> np.ndarray:
-    """A finite float64 array of exactly ``shape``.
+    """A finite float64 array of exactly ``shape`` (with ``allow_nan``: NaN marks a missing value, inf is refused).
 
     Parameters
     ----------
@@ -238,6 +240,8 @@ def as_float_array(
         What the value is, for the message (e.g. ``"camera 'cam0': K"``).
     error : type
         The exception to raise (an :class:`~mvcap.errors.MvcapError` subclass).
+    allow_nan : bool
+        Accept NaN (a missing value); infinities are refused either way.
 
     Returns
     -------
@@ -262,8 +266,24 @@ def as_float_array(
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise error(f"{what} must be numeric, got {value!r}") from exc
+    check_shape(array, shape, what, error)
+    if allow_nan:
+        if np.isinf(array).any():
+            raise error(f"{what} contains infinite values")
+    elif not np.all(np.isfinite(array)):
+        raise error(f"{what} contains non-finite values")
+    return array
+
+
+def check_shape(array: np.ndarray, shape: tuple[int, ...], what: str, error: type[MvcapError] = MvcapError
+                ) -> np.ndarray:
+    """``array`` itself if it has exactly ``shape``.
+
+    Examples
+    --------
+    >>> check_shape(np.zeros((2, 3)), (2, 3), "points").shape
+    (2, 3)
+    """
     if array.shape != shape:
         raise error(f"{what} must have shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise error(f"{what} contains non-finite values")
     return array

@@ -45,6 +45,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mvcap.errors import MvcapError
 from mvcap.geometry.camera import Camera, Rig
 from mvcap.geometry.rotations import quaternion_xyzw_from_one_matrix
+from mvcap.validate import as_float_array
 
 __all__ = [
     "CAMERAS_SCENE_TOPIC",
@@ -116,15 +117,8 @@ def foxglove_timestamp(timestamp_ns: int) -> Timestamp:
 
 
 def foxglove_array(value: Any, shape: tuple[int, ...], what: str, finite: bool = False) -> np.ndarray:
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise VizError(f"{what} must be a numeric array of shape {shape}") from exc
-    if array.shape != shape:
-        raise VizError(f"{what} must have shape {shape}, got {array.shape}")
-    if finite and not np.isfinite(array).all():
-        raise VizError(f"{what} contains NaN or infinite values")
-    return array
+    """Floats of ``shape`` for a message; NaN (nothing to draw) allowed unless ``finite``, never infinite."""
+    return as_float_array(value, shape, what, VizError, allow_nan=not finite)
 
 
 def foxglove_rotation(value: Any, what: str) -> np.ndarray:

@@ -9,6 +9,7 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf.timestamp_pb2 import Timestamp
 
+from mvcap.errors import MvcapError
 from mvcap.formats.foxglove import camera_calibration, rig_transforms
 from mvcap.formats.mcap_writer import McapWriter, nan_to_none
 from mvcap.formats.session_schema import (
@@ -33,26 +34,34 @@ from mvcap.formats.session_schema import (
 from mvcap.geometry.camera import Rig
 from mvcap.geometry.rotations import quaternion_xyzw_from_matrix
 from mvcap.hand.model import JOINT_NAMES, N_JOINTS, N_KEYPOINTS
+from mvcap.validate import as_float_array, check_shape
 
-__all__ = ["SessionWriter"]
+__all__ = [
+    "SessionWriteError",
+    "SessionWriter",
+]
 
 
 def _timestamp(time_ns: int) -> Timestamp:
     return Timestamp(seconds=time_ns // 1_000_000_000, nanos=time_ns % 1_000_000_000)
 
 
-def _array(value: np.ndarray, shape: tuple[int, ...], what: str, dtype: Any = np.float64) -> np.ndarray:
-    array = np.asarray(value, dtype=dtype)
-    if array.shape != shape:
-        raise ValueError(f"{what} must have shape {shape}, got {array.shape}")
-    if array.dtype.kind == "f" and np.isinf(array).any():
-        raise ValueError(f"{what} contains infinite values")
-    return array
+class SessionWriteError(MvcapError, ValueError):
+    """The writer was given a value the session format cannot hold (wrong shape, infinite, bad name or order)."""
+
+
+def _array(value: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """Floats of ``shape``, NaN for a missing value (written as null), never infinite."""
+    return as_float_array(value, shape, what, SessionWriteError, allow_nan=True)
+
+
+def _flags(value: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
+    return check_shape(np.asarray(value, dtype=bool), shape, what, SessionWriteError)
 
 
 def _frame(frame: int) -> int:
     if isinstance(frame, bool) or not isinstance(frame, int | np.integer) or frame < 0:
-        raise ValueError(f"frame must be a non-negative integer, got {frame!r}")
+        raise SessionWriteError(f"frame must be a non-negative integer, got {frame!r}")
     return int(frame)
 
 
@@ -169,7 +178,7 @@ class SessionWriter:
     def write_image(self, camera: str, log_time_ns: int, data: bytes, format: str = "jpeg") -> None:
         """Write one encoded image (``format`` "jpeg" or "png") on ``/<cam>/image``."""
         if format not in _IMAGE_FORMATS:
-            raise ValueError(f"image format must be one of {', '.join(_IMAGE_FORMATS)}, got {format!r}")
+            raise SessionWriteError(f"image format must be one of {', '.join(_IMAGE_FORMATS)}, got {format!r}")
         message = CompressedImage(
             timestamp=_timestamp(int(log_time_ns)),
             frame_id=_check_camera_name(camera),
@@ -207,7 +216,7 @@ class SessionWriter:
         translation = _array(palm_translation, (3,), "palm_translation")
         joints = _array(joints, (N_JOINTS,), "joints")
         if not (np.isfinite(rotation).all() and np.isfinite(translation).all() and np.isfinite(joints).all()):
-            raise ValueError("palm pose and joint angles must be finite")
+            raise SessionWriteError("palm pose and joint angles must be finite")
         self._write_json(
             TRUTH_KEYPOINTS3D_TOPIC,
             KEYPOINTS3D_SCHEMA,
@@ -242,8 +251,8 @@ class SessionWriter:
         outlier, occluded : array of bool, shape (21,)
         """
         points = _array(points, (N_KEYPOINTS, 2), "points")
-        outlier = _array(outlier, (N_KEYPOINTS,), "outlier", dtype=bool)
-        occluded = _array(occluded, (N_KEYPOINTS,), "occluded", dtype=bool)
+        outlier = _flags(outlier, (N_KEYPOINTS,), "outlier")
+        occluded = _flags(occluded, (N_KEYPOINTS,), "occluded")
         obj = {
             "frame": _frame(frame),
             "camera": _check_camera_name(camera),
