@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint clean
+.PHONY: demo sample-check test clean
 
 $(BIN)/mvcap: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,12 @@ $(BIN)/mvcap: pyproject.toml
 	touch $@
 
 MEDIAPIPE := mediapipe==1.2.3
+
+# Cross-machine tolerances of a session, per quantity (README, "Same input, same numbers"): pixels, metres,
+# quaternion components and radians, and images by their decoded pixels (mean |difference| in levels).
+SAMPLE_TOLERANCES := --atol '/*/keypoints2d=1e-3' --atol '/truth/*/keypoints2d=1e-3' \
+	--atol '/truth/keypoints3d=1e-6' --atol '/truth/hand_state=1e-6' --atol '/tf=1e-6' \
+	--atol '/*/calibration=1e-6' --image-tolerance 0.005
 
 # The tests run the MediaPipe detector on real video: the extra, mediapipe without its GUI-OpenCV dependency
 # (docs/detector.md), and the hand model built from the mediapipe 0.10.21 wheel (`mvcap models fetch`).
@@ -28,14 +34,25 @@ demo: $(BIN)/mvcap
 	$(BIN)/mvcap calibrate calib/boards -o runs/calib/rig.yaml
 	$(BIN)/mvcap process sample_logs/demo.mcap --calib runs/calib/rig.yaml -o runs/demo
 	@echo "demo: open runs/demo/run.mcap in Foxglove or Lichtblick with runs/demo/layout.json (README)"
-	@# Re-simulate the bundled sample from its documented command line and check it is bit-identical.
+	$(MAKE) --no-print-directory sample-check
+
+# Re-simulate the bundled sample from its documented command line and compare it with the bundled file within the
+# cross-machine tolerances of README ("Same input, same numbers"): bit-identical only on the machine that made it,
+# equal within these tolerances on any other.
+sample-check: $(BIN)/mvcap
 	$(BIN)/mvcap simulate -o runs/resimulated/demo.mcap --frames 360 --fps 30 --seed 0 --images \
 		--rig calib/sample_rig_truth.yaml
-	cmp runs/resimulated/demo.mcap sample_logs/demo.mcap && echo "demo: re-simulated session is bit-identical"
+	$(BIN)/mvcap diff runs/resimulated/demo.mcap sample_logs/demo.mcap $(SAMPLE_TOLERANCES)
+	@echo "sample-check: the re-simulated session equals the bundled one within the cross-machine tolerances"
 
+# The suite, then what must hold on a machine we have never seen: the suite and the sample check again with the
+# numeric libraries on other SIMD kernels (../shared/tools/other-cpu, where it exists), and a real install (the
+# wheel in a fresh venv outside the checkout, on every supported CPython found here).
 test: $(VENV)/.test-extras
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+	.ci/other_cpu.sh $(BIN)/python
+	.ci/wheel_smoke_all.sh
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

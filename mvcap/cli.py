@@ -505,15 +505,40 @@ def _add_diff(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("a", type=Path, help="first file")
     parser.add_argument("b", type=Path, help="second file")
     parser.add_argument("--topics", action="append", metavar="GLOB", help="only topics matching (repeatable)")
-    parser.add_argument("--atol", type=float, default=0.0, help="absolute tolerance for numbers (default 0: exact)")
+    parser.add_argument("--atol", action="append", metavar="[GLOB=]X", default=[],
+                        help="absolute tolerance for numbers (default 0: exact); GLOB=X for the topics matching GLOB, "
+                             "in their fields' units (repeatable; the first matching GLOB wins)")
+    parser.add_argument("--image-tolerance", type=float, metavar="LEVELS",
+                        help="compare images by their decoded pixels: equal when the mean |difference| is at most "
+                             "LEVELS (default: their bytes must be equal)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.set_defaults(handler=_run_diff)
+
+
+def _tolerances(values: list[str]) -> tuple[float, list[tuple[str, float]]]:
+    """``--atol`` values: one plain default and ``GLOB=X`` per-topic tolerances."""
+    default, per_topic = None, []
+    for value in values:
+        glob, _, number = value.rpartition("=")
+        try:
+            tolerance = float(number)
+        except ValueError:
+            raise MvcapError(f"--atol {value!r}: expected a number or GLOB=NUMBER") from None
+        if glob:
+            per_topic.append((glob, tolerance))
+        elif default is not None:
+            raise MvcapError(f"--atol: two default tolerances ({default:g} and {value}); give GLOB=X for others")
+        else:
+            default = tolerance
+    return (0.0 if default is None else default), per_topic
 
 
 def _run_diff(args: argparse.Namespace) -> int:
     from mvcap.pipeline.diff import diff_files, format_report
 
-    report = diff_files(args.a, args.b, topics=args.topics, atol=args.atol)
+    atol, topic_atol = _tolerances(args.atol)
+    report = diff_files(args.a, args.b, topics=args.topics, atol=atol, topic_atol=topic_atol,
+                        image_tolerance=args.image_tolerance)
     print(json.dumps(report.to_dict(), indent=2) if args.json else format_report(report))
     return 0 if report.equal else 1
 

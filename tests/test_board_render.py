@@ -263,9 +263,10 @@ def test_invisible_views_give_none() -> None:
     camera = _camera("c", np.array([0.0, -0.8, 0.3]))
     rng = np.random.default_rng(0)
     facing = _facing_pose(camera, SAMPLE_BOARD, 0.6)
-    assert view_angle_deg(camera, SAMPLE_BOARD, facing) == pytest.approx(0.0, abs=1e-6)
+    # An angle from arccos of a cosine near 1 is only known to sqrt(2 eps) = 2.1e-8 rad (1.2e-6 deg): 1e-5 deg.
+    assert view_angle_deg(camera, SAMPLE_BOARD, facing) == pytest.approx(0.0, abs=1e-5)
     back = _facing_pose(camera, SAMPLE_BOARD, 0.6, 180.0)
-    assert view_angle_deg(camera, SAMPLE_BOARD, back) == pytest.approx(180.0, abs=1e-6)
+    assert view_angle_deg(camera, SAMPLE_BOARD, back) == pytest.approx(180.0, abs=1e-5)
     assert render_view(camera, SAMPLE_BOARD, back, rng) is None
     grazing = _facing_pose(camera, SAMPLE_BOARD, 0.6, MAX_VIEW_ANGLE_DEG + 5)
     assert render_view(camera, SAMPLE_BOARD, grazing, rng) is None

@@ -534,6 +534,71 @@ def test_cli_exit_codes(tmp_path: Path, reference: Path) -> None:
         assert len(lines) == 1 and fragment in lines[0]
 
 
+def test_tolerance_per_topic_in_its_units(tmp_path: Path, reference: Path) -> None:
+    """A glob's tolerance applies to its topics (first match wins); the others keep the default."""
+    other = write_run(tmp_path / "b.mcap", edit=bump_point({5, 7}, delta=0.003))  # 3 mm on /hand/keypoints3d
+    assert not diff_files(reference, other, topic_atol=[("/cam*", 0.01)]).equal
+    report = diff_files(reference, other, topic_atol=[("/hand/key*", 0.005), ("/hand/*", 0.0)])
+    assert report.equal and topic(report, "/hand/keypoints3d").atol == 0.005
+    assert topic(report, "/hand/state").atol == 0.0 and topic(report, "/tf").atol == 0.0
+    assert not diff_files(reference, other, topic_atol=[("/hand/*", 0.0), ("/hand/key*", 0.005)]).equal
+    with pytest.raises(DiffError, match="matches none"):
+        diff_files(reference, other, topic_atol=[("/nope/*", 1.0)])
+    with pytest.raises(DiffError, match="finite number"):
+        diff_files(reference, other, topic_atol=[("/hand/*", float("nan"))])
+
+
+def _jpeg(image: np.ndarray) -> bytes:
+    import cv2
+
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return data.tobytes()
+
+
+def test_images_compared_by_their_pixels(tmp_path: Path) -> None:
+    """Re-encoded images that differ in a few pixels are equal within a level tolerance; a moved object is not."""
+    picture = np.zeros((48, 64, 3), np.uint8)
+    picture[10:30, 20:40] = 200
+    nudged = picture.copy()
+    nudged[10, 20] = 190  # one edge pixel: a rendering decision another CPU can make otherwise
+    moved = np.zeros_like(picture)
+    moved[14:34, 20:40] = 200
+
+    def run(name: str, image: np.ndarray) -> Path:
+        def edit(topic_name: str, frame: int, message: Any) -> Any:
+            if topic_name == "/cam0/image":
+                message.data = _jpeg(image)
+            return message
+
+        return write_run(tmp_path / name, edit=edit)
+
+    a, b, c = run("a.mcap", picture), run("b.mcap", nudged), run("c.mcap", moved)
+    assert not diff_files(a, b).equal  # bytes differ
+    close = diff_files(a, b, image_tolerance=0.5)
+    image = topic(close, "/cam0/image")
+    assert close.equal and image.status == "within atol" and image.images_compared == FRAMES
+    assert 0 < image.image_max_mean_diff <= 0.5
+    far = topic(diff_files(a, c, image_tolerance=0.5), "/cam0/image")
+    assert not far.equal and far.image_max_mean_diff > 5
+    garbage = topic(diff_files(a, write_run(tmp_path / "d.mcap"), image_tolerance=0.5), "/cam0/image")
+    assert not garbage.equal and garbage.image_max_mean_diff == float("inf")  # does not decode
+
+
+def test_cli_tolerances(tmp_path: Path, reference: Path) -> None:
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "mvcap.cli", "diff", *args], capture_output=True, text=True,
+                              timeout=120)
+
+    other = write_run(tmp_path / "b.mcap", edit=bump_point({5, 7}))
+    result = run(str(reference), str(other), "--atol", "/hand/keypoints3d=0.005", "--atol", "1e-12")
+    assert result.returncode == 0 and "/hand/keypoints3d: max |diff|" in result.stdout
+    for args, fragment in ((("--atol", "x=y"),), "--atol"), ((("--atol", "1", "--atol", "2"),), "two default"):
+        bad = run(str(reference), str(other), *args[0])
+        lines = bad.stderr.strip().splitlines()
+        assert bad.returncode == 2 and len(lines) == 1 and fragment in lines[0], bad.stderr
+
+
 # --------------------------------------------------------------------------------------------------
 # Bounded memory and the approximate median
 

@@ -78,7 +78,18 @@ def test_rig_geometry_is_plausible_and_seeded():
 
 
 def test_sample_rig_file_is_make_rig_seed_0():
-    assert load_rig(REPO / "calib" / "sample_rig_truth.yaml") == RIG
+    """The committed rig was made on another machine: equal within far less than any physical meaning.
+
+    make_rig's numbers go through trigonometry and BLAS, whose last bits differ between CPUs (~1e-16 relative);
+    1e-9 (a nanometre, a nanopixel, a nanoradian of R's entries) is seven orders above that and far below any
+    calibration's precision.
+    """
+    committed = load_rig(REPO / "calib" / "sample_rig_truth.yaml")
+    assert committed.names == RIG.names
+    for saved, made in zip(committed.cameras, RIG.cameras, strict=True):
+        assert saved.image_size == made.image_size and saved.rms_px == made.rms_px
+        for name in ("K", "dist", "R", "t"):
+            np.testing.assert_allclose(getattr(saved, name), getattr(made, name), rtol=0, atol=1e-9, err_msg=name)
 
 
 def test_make_rig_rejects_a_single_camera():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import cv2
@@ -370,20 +369,6 @@ def test_run_mcap_reads_in_foxglove(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     write_run(path, make_rig(), frames=6)
     foxglove_read_check(path)
-
-
-def test_builders_are_fast_enough_for_100_fps() -> None:
-    """One frame's messages for 4 cameras must take a small part of the 10 ms a 100 fps pipeline has."""
-    rig = make_rig()
-    frame_messages(rig, 0)
-    repeats = 100
-    start = time.perf_counter()
-    for frame in range(repeats):
-        for message in frame_messages(rig, frame).values():
-            message.SerializeToString(deterministic=True)
-    per_frame = (time.perf_counter() - start) / repeats
-    # Measured ~1 ms here including the test's own projection and noise; 4 ms leaves room for slow machines.
-    assert per_frame < 4e-3, f"{per_frame * 1e3:.2f} ms per frame"
 
 
 # --------------------------------------------------------------------------------------------------

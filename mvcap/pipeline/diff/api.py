@@ -27,12 +27,17 @@ class DiffError(MvcapError):
     """Bad arguments of :func:`diff_files` (topic globs, tolerance); one line naming the option."""
 
 
+def _tolerance(value: object, option: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise DiffError(f"{option} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0:
+        raise DiffError(f"{option} must be a finite number >= 0, got {value!r}")
+    return value
+
+
 def _check_arguments(topics: Sequence[str] | str | None, atol: float) -> tuple[list[str] | None, float]:
-    if isinstance(atol, bool) or not isinstance(atol, int | float | np.floating | np.integer):
-        raise DiffError(f"--atol must be a number, got {atol!r}")
-    atol = float(atol)
-    if not math.isfinite(atol) or atol < 0:
-        raise DiffError(f"--atol must be a finite number >= 0, got {atol!r}")
+    atol = _tolerance(atol, "--atol")
     if topics is None:
         return None, atol
     globs = [topics] if isinstance(topics, str) else list(topics)
@@ -52,7 +57,8 @@ def _schemas(reader: McapReader) -> dict[str, SchemaInfo]:
     return schemas
 
 
-def diff_files(a: str | Path, b: str | Path, topics: list[str] | None = None, atol: float = 0.0) -> DiffReport:
+def diff_files(a: str | Path, b: str | Path, topics: list[str] | None = None, atol: float = 0.0,
+               topic_atol: Sequence[tuple[str, float]] = (), image_tolerance: float | None = None) -> DiffReport:
     """Compare two MCAP files topic by topic, numerically.
 
     Parameters
@@ -64,6 +70,12 @@ def diff_files(a: str | Path, b: str | Path, topics: list[str] | None = None, at
         compared. Each glob must match a topic of A or B. None or empty: every topic.
     atol : float
         Absolute tolerance: a numeric leaf differs when ``|a - b| > atol`` (0: exact comparison).
+    topic_atol : sequence of (glob, float)
+        Tolerances of the topics matching a glob, in the units of their fields (pixels, metres, radians),
+        instead of ``atol``; the first matching glob wins.
+    image_tolerance : float, optional
+        Compare ``foxglove.CompressedImage`` payloads by their decoded pixels: two images are equal when the
+        mean absolute difference of their pixel values is at most this many levels (None: bytes must be equal).
 
     Returns
     -------
@@ -84,14 +96,24 @@ def diff_files(a: str | Path, b: str | Path, topics: list[str] | None = None, at
     Two streaming passes over each file; memory is bounded as described in the module docstring.
     """
     globs, atol = _check_arguments(topics, atol)
+    topic_atol = [(glob, _tolerance(value, f"--atol {glob}=")) for glob, value in topic_atol]
+    if image_tolerance is not None:
+        image_tolerance = _tolerance(image_tolerance, "--image-tolerance")
+
+    def tolerance_of(topic: str) -> float:
+        return next((value for glob, value in topic_atol if fnmatch.fnmatchcase(topic, glob)), atol)
+
     readers = (McapReader(a), McapReader(b))
     schemas = (_schemas(readers[0]), _schemas(readers[1]))
     selected = _select_topics(readers, sorted(set(schemas[0]) | set(schemas[1])), globs)
     log.info("diff %s vs %s: %d topics, atol %g", readers[0].path, readers[1].path, len(selected), atol)
     plans = _scan_files(readers, selected)
-    pairing = _Pairing(readers, plans, atol)
+    pairing = _Pairing(readers, plans, tolerance_of, image_tolerance)
     pairing.run()
     results = [_topic_diff(topic, plans[topic], pairing, schemas) for topic in selected]
+    for glob, _ in topic_atol:
+        if not any(fnmatch.fnmatchcase(topic, glob) for topic in selected):
+            raise DiffError(f"--atol {glob}=...: the glob matches none of the compared topics")
     report = DiffReport(str(readers[0].path), str(readers[1].path), atol, globs, results, pairing.peak_held)
     log.info("diff: %s", "equal" if report.equal else f"{sum(not t.equal for t in results)} topics differ")
     return report
@@ -146,5 +168,8 @@ def _topic_diff(
         value_mismatches=comparison.value_mismatches,
         bytes_compared=comparison.bytes_compared,
         bytes_differing_messages=comparison.bytes_differing_messages,
+        atol=comparison.atol,
+        images_compared=comparison.images_compared,
+        image_max_mean_diff=comparison.image_max_mean_diff,
         examples=comparison.examples,
     )

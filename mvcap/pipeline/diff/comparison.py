@@ -16,12 +16,14 @@ from mvcap.pipeline.diff.statistics import AbsDiffStatistics
 from mvcap.pipeline.diff.trees import (
     _ABSENT,
     _Blob,
+    _Image,
     _is_null,
     _is_number,
     _numeric_block,
     _NumericBlock,
     _path_text,
     _preview,
+    image_mean_difference,
 )
 
 # Lists shorter than this are walked leaf by leaf; longer ones are tried as numeric arrays first.
@@ -44,8 +46,11 @@ class _KeyTally:
 class _TopicComparison:
     """Running comparison results of one topic."""
 
-    def __init__(self, atol: float) -> None:
+    def __init__(self, atol: float, image_tolerance: float | None = None) -> None:
         self.atol = atol
+        self.image_tolerance = image_tolerance  # mean |pixel difference| (levels) within which images are equal
+        self.images_compared = 0
+        self.image_max_mean_diff: float | None = None
         self.statistics = AbsDiffStatistics()
         self.matched = 0
         self.leaves_over_atol = 0
@@ -139,6 +144,8 @@ class _TopicComparison:
                 continue
             if isinstance(x, _Blob) or isinstance(y, _Blob):
                 self.bytes_compared += 1
+                if x != y and self._images_within_tolerance(x, y):
+                    continue
                 if x != y:
                     bytes_differ = True
                     differences += 1
@@ -153,6 +160,15 @@ class _TopicComparison:
                     self._example(key, _path_text(path), "value", x, y)
                     want_examples = len(self.examples) < MAX_EXAMPLES
         return differences, bytes_differ
+
+    def _images_within_tolerance(self, x: Any, y: Any) -> bool:
+        """Two different image payloads whose decoded pixels differ by at most the image tolerance on average."""
+        if self.image_tolerance is None or not (isinstance(x, _Image) and isinstance(y, _Image)):
+            return False
+        self.images_compared += 1
+        mean = image_mean_difference(x, y)
+        self.image_max_mean_diff = max(mean, self.image_max_mean_diff or 0.0)
+        return mean <= self.image_tolerance
 
     def _list_pair(
         self,

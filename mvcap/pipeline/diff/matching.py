@@ -12,7 +12,7 @@ from __future__ import annotations
 import bisect
 import hashlib
 import heapq
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -171,18 +171,19 @@ class _SideTopicState:
 class _Pairing:
     """Second pass: read both files side by side, pair messages by key and compare the pairs."""
 
-    def __init__(self, readers: tuple[McapReader, McapReader], plans: dict[str, _TopicPlan], atol: float) -> None:
+    def __init__(self, readers: tuple[McapReader, McapReader], plans: dict[str, _TopicPlan],
+                 atol: Callable[[str], float], image_tolerance: float | None = None) -> None:
         self.readers = readers
         self.plans = plans
         self.states = {topic: (_SideTopicState(), _SideTopicState()) for topic in plans}
-        self.comparisons = {topic: _TopicComparison(atol) for topic in plans}
+        self.comparisons = {topic: _TopicComparison(atol(topic), image_tolerance) for topic in plans}
         self.held_count = [0, 0]
         self.peak_held = 0  # most messages held at once, both files together
         self.last_time = [-1, -1]
         # Held messages of log_time topics, oldest first, so that they can be released by time.
         self.held_by_time: list[list[tuple[int, str, _Key]]] = [[], []]
         self.time_cursor = [0, 0]
-        self.converter = _ProtobufConverter()
+        self.converter = _ProtobufConverter(keep_images=image_tolerance is not None)
 
     def _messages(self, side: int) -> Iterator[tuple[int, str, Any]]:
         reader = self.readers[side]

@@ -113,6 +113,9 @@ class TopicDiff:
     bytes_compared: int = 0
     bytes_differing_messages: int = 0
     examples: list[LeafDifference] = field(default_factory=list)
+    atol: float = 0.0  # the tolerance its numbers were compared with
+    images_compared: int = 0  # image payloads that differed as bytes and were compared by their pixels
+    image_max_mean_diff: float | None = None  # largest mean |pixel difference| of those, levels
 
     @property
     def in_a(self) -> bool:
@@ -175,7 +178,7 @@ class TopicDiff:
             return "only in B"
         if not self.equal:
             return "differs"
-        if self.max_abs_diff:
+        if self.max_abs_diff or self.image_max_mean_diff:
             return "within atol"
         return "same"
 
@@ -211,6 +214,9 @@ class TopicDiff:
             "bytes_compared": self.bytes_compared,
             "bytes_differing_messages": self.bytes_differing_messages,
             "examples": [example.to_dict() for example in self.examples],
+            "atol": self.atol,
+            "images_compared": self.images_compared,
+            "image_max_mean_diff": _json_float(self.image_max_mean_diff),
         }
 
 
@@ -269,13 +275,20 @@ def format_report(report: DiffReport) -> str:
     lines = [f"A: {report.a}", f"B: {report.b}", f"atol: {report.atol:g}"]
     if report.topic_globs is not None:
         lines.append(f"topics: {' '.join(report.topic_globs)}")
+    own = [f"{topic.topic} {topic.atol:g}" for topic in report.topics if topic.atol != report.atol]
+    if own:
+        lines.append(f"atol per topic: {', '.join(own)}")
     lines += ["", *_summary_table(report.topics)]
     differing = [topic for topic in report.topics if not topic.equal]
     for topic in differing:
         lines += ["", *_topic_details(topic)]
     lines.append("")
     if report.equal:
-        lines.append(f"equal: {len(report.topics)} topics" + (f" within atol {report.atol:g}" if report.atol else ""))
+        within = [topic for topic in report.topics if topic.status == "within atol"]
+        lines.append(f"equal: {len(report.topics)} topics" + (f", {len(within)} within tolerance:" if within else ""))
+        lines += [f"  {t.topic}: max |diff| {_number(t.max_abs_diff)} (atol {t.atol:g})"
+                  + (f", images: mean |diff| up to {_number(t.image_max_mean_diff)} levels" if t.image_max_mean_diff
+                     else "") for t in within]
     else:
         lines.append(f"DIFFERENT: {len(differing)} of {len(report.topics)} topics differ")
     return "\n".join(lines)
@@ -347,6 +360,9 @@ def _topic_details(topic: TopicDiff) -> list[str]:
     details = [f"{count} {what}" for count, what in counts if count]
     if topic.bytes_compared:
         details.append(f"bytes differ in {topic.bytes_differing_messages} messages")
+    if topic.images_compared:
+        details.append(f"{topic.images_compared} images compared by pixel: largest mean |diff| "
+                       f"{_number(topic.image_max_mean_diff)} levels")
     if details:
         lines.append("  " + "; ".join(details))
     for example in topic.examples[:_TEXT_EXAMPLES]:

@@ -1,8 +1,9 @@
 """Messages as comparable trees: protobuf to dicts, bytes as digests, numeric lists as arrays, leaf paths.
 
 JSON messages are compared as decoded; protobuf messages after conversion to a dict of every descriptor
-field (:class:`_ProtobufConverter`); ``bytes`` as a length and SHA-256 digest (:class:`_Blob`). Long lists of
-numbers (or of equal-shape rows of them) become :class:`_NumericBlock` arrays, compared at once.
+field (:class:`_ProtobufConverter`); ``bytes`` as a length and SHA-256 digest (:class:`_Blob`), and a
+``foxglove.CompressedImage``'s data, when images are compared by their pixels, also kept (:class:`_Image`).
+Long lists of numbers (or of equal-shape rows of them) become :class:`_NumericBlock` arrays, compared at once.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ import json
 import math
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 from google.protobuf.message import Message as ProtobufMessage
@@ -42,13 +44,41 @@ class _Blob:
         return f"<{self.size} bytes sha256:{self.sha256[:16]}>"
 
 
+@dataclass(frozen=True)
+class _Image(_Blob):
+    """The ``data`` of a ``foxglove.CompressedImage``, kept (compressed) to compare its pixels when asked."""
+
+    data: bytes = field(repr=False, compare=False)
+
+    @classmethod
+    def of(cls, data: bytes) -> _Image:
+        return cls(len(data), hashlib.sha256(data).hexdigest(), bytes(data))
+
+    def pixels(self) -> np.ndarray | None:
+        """The decoded image (H, W[, C]) as int16, None if it does not decode."""
+        try:
+            image = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error:
+            return None
+        return None if image is None else image.astype(np.int16)
+
+
+def image_mean_difference(a: _Image, b: _Image) -> float:
+    """Mean absolute difference of two images' pixel values (levels); inf if either fails or sizes differ."""
+    x, y = a.pixels(), b.pixels()
+    if x is None or y is None or x.shape != y.shape:
+        return math.inf
+    return float(np.mean(np.abs(x - y)))
+
+
 class _ProtobufConverter:
     """Protobuf message -> dict of every descriptor field (cached field plans per message type)."""
 
     _SCALAR, _MESSAGE, _BYTES, _ENUM = range(4)
 
-    def __init__(self) -> None:
+    def __init__(self, keep_images: bool = False) -> None:
         self._plans: dict[Descriptor, list[tuple[str, bool, bool, int, Any]]] = {}
+        self.keep_images = keep_images  # CompressedImage data as _Image (decodable), not only its digest
 
     def _plan(self, descriptor: Descriptor) -> list[tuple[str, bool, bool, int, Any]]:
         plan = self._plans.get(descriptor)
@@ -81,6 +111,14 @@ class _ProtobufConverter:
 
     def convert(self, message: ProtobufMessage) -> dict[str, Any]:
         """The message as a dict; unset fields with presence are left out, map keys sorted."""
+        result: dict[str, Any] = {}
+        if self.keep_images and message.DESCRIPTOR.full_name == "foxglove.CompressedImage":
+            result = self._convert_fields(message)
+            result["data"] = _Image.of(message.data)
+            return result
+        return self._convert_fields(message)
+
+    def _convert_fields(self, message: ProtobufMessage) -> dict[str, Any]:
         result: dict[str, Any] = {}
         for name, repeated, optional, kind, extra, is_map in self._plan(message.DESCRIPTOR):
             if optional and not message.HasField(name):
