@@ -22,6 +22,7 @@ All lengths are metres. See ``docs/boards.md`` for printing and measuring a boar
 from __future__ import annotations
 
 import difflib
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +31,10 @@ import cv2
 import numpy as np
 import yaml
 
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, opencv_reason
 from mvcap.files import atomic_write_text, read_yaml
+
+log = logging.getLogger("mvcap.calibration.calibrate")
 
 __all__ = [
     "BOARD_TYPES",
@@ -326,6 +329,17 @@ def detect_corners(board: Board, image: np.ndarray) -> tuple[np.ndarray, np.ndar
     gray = np.ascontiguousarray(image, dtype=np.uint8)
     if gray.ndim != 2:
         raise BoardError(f"detect_corners needs a grey (H, W) image, got shape {gray.shape}")
+    if gray.size == 0:
+        raise BoardError(f"detect_corners needs a non-empty image, got shape {gray.shape}")
+    try:
+        return _detect_corners(board, gray)
+    except cv2.error as exc:  # an image OpenCV's detector cannot handle: the board is not found in it
+        log.warning("board detection failed in a %dx%d image (%s): board not found", gray.shape[1], gray.shape[0],
+                    opencv_reason(exc))
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+
+
+def _detect_corners(board: Board, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if board.type == "charuco":
         corners, ids, _, _ = cv2.aruco.CharucoDetector(board.cv_board()).detectBoard(gray)
         if ids is None or len(ids) == 0:

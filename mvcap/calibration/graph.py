@@ -59,6 +59,9 @@ _TRIM_MIN_PX = 2.0
 _MAX_VIEW_RMS_PX = 5.0
 # Corners closer to one line than this fraction of a square (RMS distance) give no usable pose.
 _MIN_SPREAD_SQUARES = 0.25
+# ... and corner pixels closer to one line (or one point) than this (RMS distance, px): OpenCV raises or returns a
+# pose that fits the degenerate pixels (a board far away).
+_MIN_IMAGE_SPREAD_PX = 1.0
 # Relative-pose averaging: samples further than max(_ANGLE_FACTOR x median, _MIN_ANGLE_DEG) from the
 # medoid rotation are outliers.
 _ANGLE_FACTOR = 4.0
@@ -274,6 +277,11 @@ def _fit_view(
     spread = np.linalg.svd(planar, compute_uv=False)[-1] / math.sqrt(len(planar))
     if spread < _MIN_SPREAD_SQUARES * square_length:
         return "corners (nearly) on one line"
+    if not np.isfinite(pixels).all():
+        return "corners with non-finite pixel positions"
+    image_spread = np.linalg.svd(pixels - pixels.mean(axis=0), compute_uv=False)[-1] / math.sqrt(len(pixels))
+    if image_spread < _MIN_IMAGE_SPREAD_PX:
+        return "corners (nearly) on one line or at one pixel in the image"
     normalized = camera.undistort_points(pixels)
     if not np.all(np.isfinite(normalized)):
         return "corners outside the lens model's range"
@@ -285,10 +293,14 @@ def _fit_view(
             return f"only {keep.sum()} corners fit one board pose"
         obj = np.ascontiguousarray(object_points[keep])
         img = np.ascontiguousarray(normalized[keep])
-        ok, rvec, tvec = cv2.solvePnP(obj, img, identity, None, flags=cv2.SOLVEPNP_IPPE)
-        if not ok:
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, identity, None, flags=cv2.SOLVEPNP_IPPE)
+            if ok:
+                rvec, tvec = cv2.solvePnPRefineLM(obj, img, identity, None, rvec, tvec)
+        except cv2.error:  # degenerate corners (one pixel, one line) make OpenCV raise on some CPUs
+            ok = False
+        if not ok or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
             return "no board pose fits the corners"
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, identity, None, rvec, tvec)
         rotation = cv2.Rodrigues(rvec)[0]
         in_camera = object_points @ rotation.T + tvec.ravel()
         if np.any(in_camera[:, 2] <= 0):

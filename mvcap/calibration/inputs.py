@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, opencv_reason
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -99,7 +99,10 @@ def _image_folder(name: str, folder: Path) -> CameraInput:
 
 
 def _video(name: str, path: Path) -> CameraInput:
-    capture = cv2.VideoCapture(str(path))
+    try:
+        capture = cv2.VideoCapture(str(path))
+    except cv2.error as exc:
+        raise CalibrationInputError(f"{path}: OpenCV cannot open this video ({opencv_reason(exc)})") from exc
     try:
         if not capture.isOpened():
             raise CalibrationInputError(f"{path}: OpenCV cannot open this video")
@@ -109,6 +112,8 @@ def _video(name: str, path: Path) -> CameraInput:
             count = 0
             while capture.grab():
                 count += 1
+    except cv2.error as exc:
+        raise CalibrationInputError(f"{path}: cannot read the video ({opencv_reason(exc)})") from exc
     finally:
         capture.release()
     if count == 0:
@@ -221,8 +226,11 @@ def read_gray(path: Path) -> np.ndarray:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
         raise CalibrationInputError(f"{path}: cannot read image ({exc.strerror or exc})") from exc
-    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
-    if image is None:
+    try:
+        image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+    except cv2.error:  # OpenCV returns None for most corrupt files (also truncated ones), raises for a few
+        image = None
+    if image is None or image.size == 0:
         raise CalibrationInputError(f"{path}: not a readable image (corrupt or unsupported format)")
     return image
 
@@ -231,16 +239,33 @@ def video_frames(camera: CameraInput, frames: Sequence[int]) -> Iterator[tuple[i
     """The given frames of a camera's video, decoded in order: ``(index, "<video>#<index>", grey (H, W))``."""
     wanted = set(frames)
     last = max(frames, default=-1)
-    capture = cv2.VideoCapture(str(camera.path))
+    try:
+        capture = cv2.VideoCapture(str(camera.path))
+    except cv2.error as exc:
+        raise CalibrationInputError(f"{camera.path}: OpenCV cannot open this video ({opencv_reason(exc)})") from exc
     try:
         index = 0
-        while index <= last and capture.grab():
+        while index <= last and _grab(capture, camera.path, index):
             if index in wanted:
-                ok, image = capture.retrieve()
-                if not ok:
+                try:
+                    ok, image = capture.retrieve()
+                    if ok and image is not None and image.size:
+                        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+                except cv2.error as exc:
+                    raise CalibrationInputError(
+                        f"{camera.path}: cannot decode frame {index} ({opencv_reason(exc)})"
+                    ) from exc
+                if not ok or image is None or not image.size:
                     raise CalibrationInputError(f"{camera.path}: cannot decode frame {index}")
-                gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
                 yield index, f"{camera.path}#{index}", gray
             index += 1
     finally:
         capture.release()
+
+
+def _grab(capture: cv2.VideoCapture, path: Path, index: int) -> bool:
+    try:
+        return bool(capture.grab())
+    except cv2.error as exc:
+        raise CalibrationInputError(f"{path}: cannot read frame {index} ({opencv_reason(exc)})") from exc
+

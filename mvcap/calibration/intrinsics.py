@@ -23,7 +23,7 @@ import numpy as np
 
 from mvcap.calibration.board import Board
 from mvcap.calibration.inputs import CalibrationInputError
-from mvcap.calibration.views import ViewDetection
+from mvcap.calibration.views import ViewDetection, corners_fix_no_pose
 from mvcap.geometry.camera import Camera
 
 __all__ = [
@@ -147,7 +147,10 @@ def _without_outlier_corners(board: Board, view: ViewDetection, K: np.ndarray, d
         fit = _view_pose(objects[keep], pixels[keep], K, dist)
         if fit is None:
             return None
-        projected, _ = cv2.projectPoints(objects, fit[0][:3], fit[0][3:], K, dist)
+        try:
+            projected, _ = cv2.projectPoints(objects, fit[0][:3], fit[0][3:], K, dist)
+        except cv2.error:
+            return None
         residuals = np.where(keep, np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1), -np.inf)
         keep[int(np.argmax(residuals))] = False
         refit = _view_pose(objects[keep], pixels[keep], K, dist)
@@ -161,16 +164,23 @@ def _view_pose(
 ) -> tuple[np.ndarray, float] | None:
     """Best board pose of one view for given intrinsics: both IPPE solutions refined by LM, the lower error kept.
 
-    Returns the pose vector (6,) (Rodrigues vector, translation) and its RMS (px), or None when no pose fits.
+    Returns the pose vector (6,) (Rodrigues vector, translation) and its RMS (px), or None when no pose fits:
+    the corners are degenerate (:func:`~mvcap.calibration.views.corners_fix_no_pose`) or OpenCV finds no
+    pose (or fails).
     """
+    if corners_fix_no_pose(pixels):
+        return None
     best: tuple[np.ndarray, float] | None = None
     try:
         _, rvecs, tvecs, _ = cv2.solvePnPGeneric(object_points, pixels, K, dist, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
         rvecs, tvecs = (), ()
     for rvec, tvec in zip(rvecs, tvecs, strict=True):
-        rvec, tvec = cv2.solvePnPRefineLM(object_points, pixels, K, dist, rvec, tvec)
-        projected, _ = cv2.projectPoints(object_points, rvec, tvec, K, dist)
+        try:
+            rvec, tvec = cv2.solvePnPRefineLM(object_points, pixels, K, dist, rvec, tvec)
+            projected, _ = cv2.projectPoints(object_points, rvec, tvec, K, dist)
+        except cv2.error:
+            continue
         rms = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - pixels) ** 2, axis=1))))
         if tvec.ravel()[2] > 0 and math.isfinite(rms) and (best is None or rms < best[1]):
             best = (np.concatenate([rvec.ravel(), tvec.ravel()]), rms)
@@ -384,13 +394,26 @@ def _pnp_residuals(board: Board, view: ViewDetection, K: np.ndarray, dist: np.nd
     """Reprojection residual lengths of one view after fitting its pose alone (PnP), shape (M,) px."""
     objects = board.object_points()[view.ids].astype(np.float64)
     pixels = view.pixels.astype(np.float64)
-    ok, rvec, tvec = cv2.solvePnP(objects, pixels, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    unfitted = np.full(len(objects), np.inf)
+    if corners_fix_no_pose(pixels):
+        return unfitted
+    # OpenCV raises (rather than returning ok=False) on some degenerate views, depending on the CPU's kernels.
+    try:
+        ok, rvec, tvec = cv2.solvePnP(objects, pixels, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        ok = False
     if not ok:
-        ok, rvec, tvec = cv2.solvePnP(objects, pixels, K, dist)
+        try:
+            ok, rvec, tvec = cv2.solvePnP(objects, pixels, K, dist)
+        except cv2.error:
+            ok = False
     if not ok:
-        return np.full(len(objects), np.inf)
-    rvec, tvec = cv2.solvePnPRefineLM(objects, pixels, K, dist, rvec, tvec)
-    projected, _ = cv2.projectPoints(objects, rvec, tvec, K, dist)
+        return unfitted
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(objects, pixels, K, dist, rvec, tvec)
+        projected, _ = cv2.projectPoints(objects, rvec, tvec, K, dist)
+    except cv2.error:
+        return unfitted
     return np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1)
 
 
@@ -416,9 +439,11 @@ def _holdout_rms(
         _, K, dist, _ = _calibrate(board, train, image_size, k3_free, start=(K_all, dist_all))
         for view in test:
             residuals = _pnp_residuals(board, view, K, dist)
+            if not np.isfinite(residuals).all():
+                continue  # a view without a pose: rejected by the fit, it predicts nothing here either
             squared += float(np.sum(residuals**2))
             count += residuals.size
-    return math.sqrt(squared / count)
+    return math.sqrt(squared / count) if count else math.nan
 
 
 def calibrate_intrinsics(
@@ -535,7 +560,10 @@ def _clean_high_views(
     for view, error, high in zip(views, per_view, too_high, strict=True):
         cleaned = _without_outlier_corners(board, view, K, dist, _REJECT_FACTOR * median) if high else view
         if cleaned is None:
-            rejected[view.frame] = f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px"
+            rejected[view.frame] = (
+                "no board pose fits its corners" if not math.isfinite(error)
+                else f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px"
+            )
             continue
         if cleaned is not view:
             dropped[view.frame] = view.ids.size - cleaned.ids.size
@@ -554,7 +582,8 @@ def known_intrinsics_rejections(
     }
     median = float(np.median(list(per_view.values()))) if per_view else math.nan
     rejected = {
-        frame: f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px (given intrinsics)"
+        frame: "no board pose fits its corners (given intrinsics)" if not math.isfinite(error)
+        else f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px (given intrinsics)"
         for frame, error in per_view.items()
         if error > _REJECT_FACTOR * median
     }

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from mvcap.calibration.board import Board
-from mvcap.calibration.views import ViewDetection
+from mvcap.calibration.views import ViewDetection, corners_fix_no_pose
 from mvcap.geometry.camera import Camera
 from mvcap.geometry.rigid import fit_rigid
 
@@ -68,9 +68,14 @@ def _angle_deg(rotation_a: np.ndarray, rotation_b: np.ndarray) -> float:
 def _view_rotation(board: Board, view: ViewDetection, camera: Camera) -> np.ndarray | None:
     """Board -> camera rotation of one view by PnP, (3, 3); None when PnP fails."""
     objects = board.object_points()[view.ids].astype(np.float64)
-    ok, rvec, _ = cv2.solvePnP(objects, view.pixels.astype(np.float64), camera.K, camera.dist,
-                               flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
+    if corners_fix_no_pose(view.pixels):
+        return None
+    try:
+        ok, rvec, _ = cv2.solvePnP(objects, view.pixels.astype(np.float64), camera.K, camera.dist,
+                                   flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:  # degenerate corners (one pixel, one line): no pose, like ok=False
+        return None
+    if not ok or not np.isfinite(rvec).all():
         return None
     return cv2.Rodrigues(rvec)[0]
 

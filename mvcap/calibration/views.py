@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import math
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from mvcap.progress import progress
 __all__ = [
     "DETECTION_ATTEMPTS",
     "ViewDetection",
+    "corners_fix_no_pose",
     "detect_board",
     "detect_views",
     "grid_orientation",
@@ -48,6 +50,8 @@ _MIN_VIEW_AREA_FRACTION = 0.004
 # ... and not all on one line of the board: the ratio of the singular values of the centred board
 # coordinates must exceed this.
 _MIN_VIEW_SPREAD = 0.15
+# Corner pixels that spread less than this (RMS across their main axis) fix no pose: all at one pixel, one line.
+_MIN_POSE_SPREAD_PX = 1.0
 # Previews (the Foxglove output's images) are at most this many pixels wide or high, JPEG of this quality.
 _PREVIEW_MAX_SIDE = 1280
 
@@ -172,7 +176,8 @@ def _preview(gray: np.ndarray) -> tuple[bytes, float]:
     height, width = gray.shape
     scale = min(1.0, _PREVIEW_MAX_SIDE / max(width, height))
     if scale < 1.0:
-        gray = cv2.resize(gray, (round(width * scale), round(height * scale)), interpolation=cv2.INTER_AREA)
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))  # a 1-pixel-high strip stays 1 high
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         scale = gray.shape[1] / width
     ok, encoded = cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, _PREVIEW_QUALITY])
     if not ok:  # pragma: no cover - OpenCV's JPEG encoder does not fail on a valid grey image
@@ -297,7 +302,10 @@ def _dictionary_hint(board: Board, views: Sequence[ViewDetection], cameras: Mapp
         for name in aruco_dictionary_names():
             dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
             for image in (gray, 255 - gray, np.ascontiguousarray(gray[:, ::-1])):
-                _, ids, _ = cv2.aruco.ArucoDetector(dictionary).detectMarkers(image)
+                try:
+                    _, ids, _ = cv2.aruco.ArucoDetector(dictionary).detectMarkers(image)
+                except cv2.error:  # an image the detector cannot handle shows no markers (this is only a hint)
+                    ids = None
                 counts[name] = max(counts.get(name, 0), 0 if ids is None else len(ids))
     # Larger dictionaries contain the smaller ones of their marker size: name the smallest that explains the markers.
     best = min(counts, key=lambda name: (-counts[name], _dictionary_markers(name), name), default=None)
@@ -323,7 +331,10 @@ def _chessboard_hint(board: Board, views: Sequence[ViewDetection], cameras: Mapp
         for size in ((width - 1, height - 1), (width + 1, height + 1), (height, width)):
             if min(size) < 2 or size == (width, height):
                 continue
-            found, _ = cv2.findChessboardCornersSB(gray, size)
+            try:
+                found, _ = cv2.findChessboardCornersSB(gray, size)
+            except cv2.error:  # an image the detector cannot handle shows no board (this is only a hint)
+                found = False
             if found:
                 return f"a {size[0]}x{size[1]} inner-corner chessboard is visible: is inner_corners {list(size)}?"
     return (
@@ -337,6 +348,21 @@ def _view_image(view: ViewDetection, cameras: Mapping[str, CameraInput]) -> np.n
     if camera.kind == "images":
         return read_gray(Path(view.source))
     return next((gray for _, _, gray in video_frames(camera, [view.frame])), None)
+
+
+def corners_fix_no_pose(pixels: np.ndarray) -> bool:
+    """Whether a view's corner pixels cannot fix a board pose: fewer than 4, not finite, or (nearly) on one line.
+
+    "On one line" is an RMS spread across the corners' main axis under :data:`_MIN_POSE_SPREAD_PX` (all corners
+    at one pixel, or an edge-on board): OpenCV then either raises or returns a pose that fits the degenerate
+    pixels (a board kilometres away), neither of which describes the view. Views that passed
+    :func:`view_problem` (a convex hull of at least 0.4 % of the image) are far from it.
+    """
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    if len(pixels) < 4 or not np.isfinite(pixels).all():
+        return True
+    spread = np.linalg.svd(pixels - pixels.mean(axis=0), compute_uv=False)[-1] / math.sqrt(len(pixels))
+    return bool(spread < _MIN_POSE_SPREAD_PX)
 
 
 def view_problem(board: Board, ids: np.ndarray, pixels: np.ndarray, image_size: tuple[int, int]) -> str | None:
@@ -359,6 +385,8 @@ def view_problem(board: Board, ids: np.ndarray, pixels: np.ndarray, image_size: 
     """
     if ids.size < _MIN_VIEW_CORNERS:
         return f"only {ids.size} corner{'s' if ids.size != 1 else ''} (need {_MIN_VIEW_CORNERS})"
+    if not np.isfinite(pixels).all():
+        return "corners with non-finite pixel positions"
     board_xy = board.object_points()[ids, :2]
     singular = np.linalg.svd(board_xy - board_xy.mean(axis=0), compute_uv=False)
     if singular[1] < _MIN_VIEW_SPREAD * singular[0]:

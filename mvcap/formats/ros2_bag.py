@@ -399,8 +399,11 @@ class Ros2Bag:
                 time = self._capture_time(decoded, message, topic)
                 data, fmt, size = self._encoded(decoded, topic, message.log_time, None)
                 if size is None:
-                    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-                    if image is None:
+                    try:
+                        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+                    except cv2.error:  # an empty or malformed buffer; most corrupt images give None
+                        image = None
+                    if image is None or not image.size:
                         raise Ros2BagError(
                             f"{self.path}: topic {topic} at log time {message.log_time}: the {fmt} image cannot "
                             "be decoded"

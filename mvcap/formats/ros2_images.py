@@ -124,7 +124,10 @@ def raw_image_to_array(
     pixels = rows.reshape(height, width, channels) if channels > 1 else rows
     conversion = _COLOR_CONVERSIONS.get(encoding)
     if conversion is not None:
-        return cv2.cvtColor(np.ascontiguousarray(pixels), conversion)
+        try:
+            return cv2.cvtColor(np.ascontiguousarray(pixels), conversion)
+        except cv2.error as exc:
+            raise Ros2BagError(f"{where}: cannot convert the {width}x{height} {encoding} image to BGR") from exc
     return np.ascontiguousarray(pixels)
 
 

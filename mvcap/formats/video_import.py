@@ -29,7 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, opencv_reason
 from mvcap.files import read_text
 from mvcap.formats.calib_import import ForeignCalibration, _size_text
 from mvcap.formats.session import SessionWriter
@@ -295,7 +295,10 @@ class _Video:
         self.camera, self.path, self.passthrough = camera, path, passthrough
         if not path.is_file():
             raise VideoImportError(f"{path}: no such file")
-        self.capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        try:
+            self.capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        except cv2.error as exc:
+            raise VideoImportError(f"{path}: cannot open it as a video ({opencv_reason(exc)})") from exc
         if not self.capture.isOpened():
             raise VideoImportError(f"{path}: cannot open it as a video (not a video file, or truncated/corrupt)")
         if passthrough and not self.capture.set(cv2.CAP_PROP_FORMAT, -1):
@@ -317,8 +320,11 @@ class _Video:
         for index in itertools.count():
             if limit is not None and index >= limit:
                 return
-            ok, frame = self.capture.read()
-            if not ok or frame is None:
+            try:
+                ok, frame = self.capture.read()
+            except cv2.error as exc:
+                raise VideoImportError(f"{self.path}: frame {index} cannot be decoded ({opencv_reason(exc)})") from exc
+            if not ok or frame is None or not frame.size:
                 if index == 0:
                     raise VideoImportError(f"{self.path}: no frame could be decoded (corrupt or unsupported video)")
                 return
@@ -328,6 +334,8 @@ class _Video:
     def _image(self, frame: np.ndarray, index: int) -> np.ndarray:
         if frame.ndim == 2:
             frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+        if frame.ndim != 3 or frame.shape[2] != 3:
+            raise VideoImportError(f"{self.path}: frame {index} has shape {frame.shape}, not a BGR image")
         if frame.shape[:2] != (self.size[1], self.size[0]):
             raise VideoImportError(
                 f"{self.path}: frame {index} is {frame.shape[1]}x{frame.shape[0]}, the video declares "

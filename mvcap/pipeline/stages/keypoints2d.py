@@ -134,8 +134,11 @@ class MediapipeKeypointsStage(Stage):
                 continue
             data, _ = images[c]
             self._images += 1
-            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-            if image is None:
+            try:
+                image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if len(data) else None
+            except cv2.error:  # an empty or malformed buffer; most corrupt images give None
+                image = None
+            if image is None or not image.size:
                 raise MvcapError(f"/{camera.name}/image at {int(times_ns[c])} ns: the image cannot be decoded")
             begin = time.perf_counter()
             detections = detector.detect(image, int(times_ns[c]) // 1_000_000)
