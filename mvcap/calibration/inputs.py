@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from mvcap.errors import MvcapError
+from mvcap.files import MAX_IMAGE_PIXELS, check_image, read_image_bytes
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -98,11 +99,21 @@ def _image_folder(name: str, folder: Path) -> CameraInput:
     return CameraInput(name, folder, "images", dict(sorted(files.items())), len(files))
 
 
+def _check_video_size(path: Path, size: tuple[int, int]) -> None:
+    """Refuse a video whose frames would exceed the image pixel limit (the container declares their size)."""
+    if size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise CalibrationInputError(
+            f"{path}: {size[0]}x{size[1]} frames, more than the {MAX_IMAGE_PIXELS}-pixel limit (docs/limits.md)"
+        )
+
+
 def _video(name: str, path: Path) -> CameraInput:
     capture = cv2.VideoCapture(str(path))
     try:
         if not capture.isOpened():
             raise CalibrationInputError(f"{path}: OpenCV cannot open this video")
+        size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        _check_video_size(path, size)  # before any frame is decoded
         count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         if count <= 0:
             # Some containers do not store the count: read through once (grab() does not convert frames).
@@ -113,6 +124,7 @@ def _video(name: str, path: Path) -> CameraInput:
         capture.release()
     if count == 0:
         raise CalibrationInputError(f"{path}: the video has no frames")
+    _check_video_size(path, size)
     return CameraInput(name, path, "video", {}, count)
 
 
@@ -216,12 +228,16 @@ def select_frames(cameras: Sequence[CameraInput], max_frames: int, seed: int) ->
 
 
 def read_gray(path: Path) -> np.ndarray:
-    """One image file as grey, shape (H, W) uint8; :class:`CalibrationInputError` when unreadable."""
+    """One image file as grey, shape (H, W) uint8; :class:`CalibrationInputError` when unreadable.
+
+    The file's size and the pixel count its header declares are checked before decoding (docs/limits.md).
+    """
+    data = read_image_bytes(path, CalibrationInputError)
+    check_image(data, str(path), CalibrationInputError)
     try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError as exc:
-        raise CalibrationInputError(f"{path}: cannot read image ({exc.strerror or exc})") from exc
-    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data else None
+    except cv2.error as exc:  # OpenCV's own limits (OPENCV_IO_MAX_IMAGE_PIXELS) for formats not checked above
+        raise CalibrationInputError(f"{path}: OpenCV refuses to decode this image ({exc.err or exc})") from exc
     if image is None:
         raise CalibrationInputError(f"{path}: not a readable image (corrupt or unsupported format)")
     return image

@@ -38,9 +38,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 
-from mvcap.files import read_text
+from mvcap.files import MAX_YAML_BYTES, check_file_size, parse_yaml, read_text
 from mvcap.formats.rig_io import UNIT_SCALES, load_anipose, load_rig
 from mvcap.geometry.camera import CalibrationError, Camera, Rig
 
@@ -231,8 +230,8 @@ def _size(width: Any, height: Any, source: Path, what: str) -> tuple[int, int]:
 
 def _read_anipose(path: Path) -> list[_CameraRecord]:
     try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        document = tomllib.loads(read_text(path, "calibration", CalibrationImportError, MAX_YAML_BYTES))
+    except (CalibrationImportError, tomllib.TOMLDecodeError):
         document = {}  # load_anipose below reports the problem with its own message
     for key, table in document.items():
         if isinstance(table, dict) and table.get("fisheye") is True:
@@ -298,13 +297,10 @@ def _plain_value(value: Any) -> Any:
 
 def _read_plain_yaml(path: Path) -> dict[str, Any] | None:
     """The top level of a YAML file without OpenCV's ``%YAML`` directive; None for OpenCV's own YAML."""
-    text = read_text(path, "calibration", CalibrationImportError)
+    text = read_text(path, "calibration", CalibrationImportError, MAX_YAML_BYTES)
     if text.lstrip().startswith("%YAML"):
         return None
-    try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise _error(path, f"not valid YAML ({exc.__class__.__name__})") from exc
+    document = parse_yaml(text, str(path), CalibrationImportError)
     if not isinstance(document, dict) or not document:
         raise _error(path, "expected a YAML mapping of calibration keys")
     return {str(key): _plain_value(value) for key, value in document.items()}
@@ -317,6 +313,7 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
         plain = _read_plain_yaml(path)
         if plain is not None:
             return plain
+    check_file_size(path, MAX_YAML_BYTES, "calibration", CalibrationImportError)  # before OpenCV parses it
     # OpenCV's parser raises cv2.error, which the Python binding re-raises as SystemError.
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
@@ -597,14 +594,14 @@ _READERS = {"anipose": None, "opencv": _read_opencv, "handpose3d": _read_handpos
 
 def _looks_like_mvcap(path: Path) -> bool:
     try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError):
+        text = read_text(path, "calibration", CalibrationImportError, MAX_YAML_BYTES)
+    except CalibrationImportError:
         return False
     if text.lstrip().startswith("%YAML"):
         return False  # the directive OpenCV writes and needs
     try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError:
+        document = parse_yaml(text, str(path), CalibrationImportError)
+    except CalibrationImportError:
         return False
     return isinstance(document, dict) and isinstance(document.get("cameras"), dict)
 

@@ -37,6 +37,7 @@ from mvcap.formats.mcap_records import (
     _MESSAGE_HEADER,
     _RECORD_HEADER,
     MAGIC,
+    MAX_JSON_MESSAGE_BYTES,
     MAX_RECORD_BYTES,
     _Block,
     _Corrupt,
@@ -452,17 +453,24 @@ class McapReader:
         wanted = {topics} if isinstance(topics, str) else set(topics)
         return {cid for cid, channel in self._index.channels.items() if channel.topic in wanted}
 
-    def _load_block(self, handle: IO[bytes], block: _Block) -> list[Message]:
+    def _load_block(self, handle: IO[bytes], block: _Block, channel_ids: set[int] | None = None) -> list[Message]:
+        """The messages of a block; with ``channel_ids``, only theirs are copied out (others cost no memory)."""
         opcode, body = self._read_record_at(handle, block.offset, block.offset + block.length)
         if block.is_chunk:
             if opcode != Opcode.CHUNK:
                 raise _Corrupt(f"the chunk index points at a non-chunk record at byte {block.offset}")
             records = _parse_chunk(body).records
-            return [
-                _parse_message(records, start, end)
-                for inner, start, end in _iter_chunk_records(records)
-                if inner == Opcode.MESSAGE
-            ]
+            del body  # the compressed copy is no longer needed while the messages are copied out
+            messages = []
+            for inner, start, end in _iter_chunk_records(records):
+                if inner != Opcode.MESSAGE:
+                    continue
+                if channel_ids is not None and end - start >= _MESSAGE_HEADER.size:
+                    channel_id = _MESSAGE_HEADER.unpack_from(records, start)[0]
+                    if channel_id in self._index.channels and channel_id not in channel_ids:
+                        continue
+                messages.append(_parse_message(records, start, end))
+            return messages
         if opcode != Opcode.MESSAGE:
             raise _Corrupt(f"expected a message record at byte {block.offset}")
         return [_parse_message(body, 0, len(body))]
@@ -513,7 +521,7 @@ class McapReader:
                     block = blocks[next_block]
                     next_block += 1
                     try:
-                        messages = self._load_block(handle, block)
+                        messages = self._load_block(handle, block, channel_ids)
                     except _Corrupt as exc:
                         raise McapFormatError(f"{self.path}: corrupt MCAP file: {exc}") from exc
                     for position, message in enumerate(messages):
@@ -558,6 +566,11 @@ class McapReader:
     def decode(self, schema: Schema | None, channel: Channel, message: Message) -> Any:
         """Decode one raw message with its channel's encoding and schema."""
         decoder = self._decoder(schema, channel)
+        if channel.message_encoding == "json" and len(message.data) > MAX_JSON_MESSAGE_BYTES:
+            raise McapFormatError(
+                f"{self.path}: the JSON message on {channel.topic!r} at log time {message.log_time} has "
+                f"{len(message.data)} bytes, more than the {MAX_JSON_MESSAGE_BYTES}-byte limit (docs/limits.md)"
+            )
         try:
             return decoder(message.data)
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # JSONDecodeError is a ValueError

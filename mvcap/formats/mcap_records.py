@@ -24,10 +24,18 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Message, Metadata, Schema
 
-__all__ = ["MAGIC", "MAX_RECORD_BYTES"]
+__all__ = ["MAGIC", "MAX_JSON_MESSAGE_BYTES", "MAX_MESSAGE_BYTES", "MAX_RECORD_BYTES"]
 
-#: Largest record (or decompressed chunk) the reader loads into memory, bytes.
-MAX_RECORD_BYTES = 512 * 2**20
+#: Largest record (or decompressed chunk) the reader loads into memory, bytes. Writers close a chunk at about
+#: 1 MiB (rosbag2: 768 KiB), or after one message larger than that, so a chunk is at most a little over the
+#: largest message; a chunk and the messages copied out of it then stay near 2 x 256 MiB.
+MAX_RECORD_BYTES = 256 * 2**20
+#: Largest message read, bytes: a 4K RGB raw image is 25 MB, an 8K JPEG 10-20 MB. A zstd chunk of 185 KB can
+#: hold a 500 MiB message of zeros, so the cap is what bounds memory, not the file size.
+MAX_MESSAGE_BYTES = 64 * 2**20
+#: Largest JSON message decoded, bytes: mvcap's JSON messages (keypoints, points, stage outputs) are a few KB
+#: per frame, and ``json`` needs up to ~20 bytes of memory per byte of input (``[[],[],...]``).
+MAX_JSON_MESSAGE_BYTES = 16 * 2**20
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, length of the record body
 _MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -137,6 +145,12 @@ def _parse_message(records: bytes, start: int, end: int) -> Message:
     if end - start < _MESSAGE_HEADER.size:
         raise _Corrupt("a message record is shorter than its header")
     channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(records, start)
+    size = end - start - _MESSAGE_HEADER.size
+    if size > MAX_MESSAGE_BYTES:
+        raise _Corrupt(
+            f"a message at log time {log_time} has {size} bytes, more than the {MAX_MESSAGE_BYTES}-byte limit "
+            "(docs/limits.md)"
+        )
     return Message(
         channel_id=channel_id,
         sequence=sequence,

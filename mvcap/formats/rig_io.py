@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import yaml
 
-from mvcap.files import atomic_write_text, read_yaml
+from mvcap.files import MAX_YAML_BYTES, atomic_write_text, read_text, read_yaml
 from mvcap.geometry.camera import CalibrationError, Camera, Rig
 from mvcap.validate import as_float_array
 
@@ -142,10 +142,9 @@ def load_anipose(path: str | Path, unit: str | float) -> Rig:
     """
     path = Path(path)
     scale = _unit_scale(unit)
+    text = read_text(path, "calibration", CalibrationError, MAX_YAML_BYTES)  # one line for a binary file too
     try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read calibration ({exc.strerror or exc})") from exc
+        document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"{path}: not valid TOML ({exc})") from exc
     cameras = []

@@ -26,6 +26,7 @@ import numpy as np
 from mcap.records import Channel, Message, Schema
 from mcap_ros2.decoder import DecoderFactory
 
+from mvcap.files import check_image
 from mvcap.formats.mcap_reader import ChannelInfo, McapFormatError, McapReader
 from mvcap.formats.ros2_images import encode_png, image_format, raw_image_to_array
 from mvcap.formats.ros2_topics import (
@@ -399,7 +400,12 @@ class Ros2Bag:
                 time = self._capture_time(decoded, message, topic)
                 data, fmt, size = self._encoded(decoded, topic, message.log_time, None)
                 if size is None:
-                    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                    where = f"{self.path}: topic {topic} at log time {message.log_time}"
+                    check_image(data, where, Ros2BagError)  # header first: the size limit (docs/limits.md)
+                    try:
+                        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                    except cv2.error:
+                        image = None
                     if image is None:
                         raise Ros2BagError(
                             f"{self.path}: topic {topic} at log time {message.log_time}: the {fmt} image cannot "

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from mvcap.errors import MvcapError
-from mvcap.files import read_text
+from mvcap.files import MAX_IMAGE_PIXELS, read_text
 from mvcap.formats.calib_import import ForeignCalibration, _size_text
 from mvcap.formats.session import SessionWriter
 from mvcap.geometry.camera import Rig
@@ -308,6 +308,11 @@ class _Video:
         if min(self.size) <= 0:
             self.close()
             raise VideoImportError(f"{path}: the video stream has no frame size (not a video, or corrupt)")
+        if self.size[0] * self.size[1] > MAX_IMAGE_PIXELS:  # before any frame is decoded (docs/limits.md)
+            self.close()
+            raise VideoImportError(
+                f"{path}: {self.size[0]}x{self.size[1]} frames, more than the {MAX_IMAGE_PIXELS}-pixel limit"
+            )
 
     def close(self) -> None:
         self.capture.release()

@@ -16,9 +16,8 @@ import logging
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
-import yaml
-
 from mvcap.errors import MvcapError
+from mvcap.files import parse_yaml
 from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import rig_from_dict
 from mvcap.formats.session import Session
@@ -134,9 +133,12 @@ def replay_run(
     if metadata is None or "pipeline_yaml" not in metadata or "rig_yaml" not in metadata:
         raise MvcapError(f"{run_mcap}: not an mvcap run (no mvcap.run metadata with the pipeline and rig)")
     try:
-        rig = rig_from_dict(yaml.safe_load(metadata["rig_yaml"]), source=f"{run_mcap} (recorded rig)")
-        pipeline = pipeline_from_dict(yaml.safe_load(metadata["pipeline_yaml"]), f"{run_mcap} (recorded pipeline)")
-    except (CalibrationError, yaml.YAMLError) as exc:
+        # The same bounded parser as for a user's files: a received run may hold an alias bomb.
+        rig_source, pipeline_source = f"{run_mcap} (recorded rig)", f"{run_mcap} (recorded pipeline)"
+        rig = rig_from_dict(parse_yaml(metadata["rig_yaml"], rig_source, CalibrationError), source=rig_source)
+        pipeline = pipeline_from_dict(parse_yaml(metadata["pipeline_yaml"], pipeline_source, PipelineError),
+                                      pipeline_source)
+    except CalibrationError as exc:
         raise MvcapError(f"{run_mcap}: recorded metadata is unreadable ({exc})") from exc
     pipeline = with_overrides(pipeline, overrides)
     slots = [s.slot for s in pipeline.stages]

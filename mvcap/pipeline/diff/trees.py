@@ -22,6 +22,8 @@ import numpy as np
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 from google.protobuf.message import Message as ProtobufMessage
 
+from mvcap.errors import MvcapError
+from mvcap.files import check_image
 from mvcap.pipeline.diff.report import _json_float
 
 _EXACT_FLOAT_INT = 2**53  # integers up to this magnitude convert to float64 without rounding
@@ -57,8 +59,9 @@ class _Image(_Blob):
     def pixels(self) -> np.ndarray | None:
         """The decoded image (H, W[, C]) as int16, None if it does not decode."""
         try:
+            check_image(self.data, "image")  # a header declaring gigapixels is not decoded (docs/limits.md)
             image = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_UNCHANGED)
-        except cv2.error:
+        except (cv2.error, MvcapError):
             return None
         return None if image is None else image.astype(np.int16)
 

@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mvcap.errors import MvcapError
+from mvcap.files import check_image
 from mvcap.geometry.triangulation import extrinsic_matrices, triangulate_dlt
 from mvcap.pipeline.stages.base import SESSION, ParameterError, Stage, StageContext, frame_header
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
@@ -134,9 +135,15 @@ class MediapipeKeypointsStage(Stage):
                 continue
             data, _ = images[c]
             self._images += 1
-            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            where = f"/{camera.name}/image at {int(times_ns[c])} ns"
+            # Header checked first: a small file may declare gigapixels (docs/limits.md).
+            check_image(data, where, MvcapError, expected_size=camera.image_size)
+            try:
+                image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            except cv2.error as exc:
+                raise MvcapError(f"{where}: OpenCV refuses to decode the image ({exc.err or exc})") from exc
             if image is None:
-                raise MvcapError(f"/{camera.name}/image at {int(times_ns[c])} ns: the image cannot be decoded")
+                raise MvcapError(f"{where}: the image cannot be decoded")
             begin = time.perf_counter()
             detections = detector.detect(image, int(times_ns[c]) // 1_000_000)
             self.detection_seconds += time.perf_counter() - begin
