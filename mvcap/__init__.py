@@ -15,6 +15,7 @@ then :mod:`mvcap.calibration`, :mod:`mvcap.detection` and :mod:`mvcap.viz`, then
 from __future__ import annotations
 
 import importlib
+import os
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
@@ -22,6 +23,11 @@ try:
     __version__ = version("mvcap")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
+
+# OpenCV reads its decoded-image pixel limit once, when cv2 is imported: make it mvcap's (files.MAX_IMAGE_PIXELS,
+# tests/test_limits.py checks they agree) so that formats whose headers mvcap does not parse (TIFF, WebP, ...)
+# are bounded too (docs/limits.md). A value the user set wins.
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(2**25))
 
 #: Public name -> the module that defines it.
 _ENTRY_POINTS = {

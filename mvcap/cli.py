@@ -133,7 +133,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
     if rig is not None and args.cameras is not None and args.cameras != len(rig):
         raise MvcapError(f"--cameras {args.cameras} contradicts --rig {args.rig}, which has {len(rig)} cameras")
     config = SimulationConfig(
-        n_cameras=len(rig) if rig is not None else args.cameras or SimulationConfig().n_cameras,
+        n_cameras=len(rig) if rig is not None else (
+            SimulationConfig().n_cameras if args.cameras is None else args.cameras),  # 0 is refused, not 4
         n_frames=args.frames,
         fps=args.fps,
         seed=args.seed,

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from mvcap.files import MAX_YAML_BYTES, check_file_size, parse_yaml, read_text
-from mvcap.formats.rig_io import UNIT_SCALES, load_anipose, load_rig
+from mvcap.formats.rig_io import UNIT_SCALES, check_camera_names, load_anipose, load_rig
 from mvcap.geometry.camera import CalibrationError, Camera, Rig
 
 __all__ = [
@@ -744,6 +744,8 @@ class ForeignCalibration:
                 f"cameras {names} have no extrinsics (rotation, translation); only one camera may lack them "
                 "(it is then the world frame)",
             )
+        # Refused here, not by a later command: a rig nothing can use must not be written.
+        check_camera_names([record.name for record in records], str(self.paths[0]), CalibrationImportError)
         cameras = []
         for record in records:
             size = self._image_size(record, video_sizes)

@@ -33,11 +33,15 @@ import numpy as np
 import yaml
 
 from mvcap.files import MAX_YAML_BYTES, atomic_write_text, read_text, read_yaml
+from mvcap.formats.session_schema import is_camera_name
 from mvcap.geometry.camera import CalibrationError, Camera, Rig
 from mvcap.validate import as_float_array
 
 __all__ = [
+    "CAMERA_KEYS",
+    "MAX_CAMERAS",
     "UNIT_SCALES",
+    "check_camera_names",
     "load_anipose",
     "load_rig",
     "rig_from_dict",
@@ -45,6 +49,14 @@ __all__ = [
     "save_anipose",
     "save_rig",
 ]
+
+#: Largest number of cameras in a rig. Twice the largest published rig (CMU's Panoptic Studio, 521 sensors):
+#: every camera costs three session topics, a detector and a column of every per-frame array, so a file with
+#: 60,000 cameras (a 1 MB YAML alias bomb) is refused before any camera is built.
+MAX_CAMERAS = 1024
+#: The keys of a camera in mvcap's calibration YAML (others, e.g. ``fisheye: true``, are refused).
+CAMERA_KEYS = ("image_size", "K", "dist", "R", "t", "rms_px")
+_TOP_KEYS = ("units", "cameras")
 
 #: Metres per unit for the translation units accepted by :func:`load_anipose` / :func:`save_anipose`.
 UNIT_SCALES: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -67,22 +79,67 @@ def rig_to_dict(rig: Rig) -> dict:
     return {"units": "m", "cameras": cameras}
 
 
+def check_camera_names(names: list[object], source: str, error: type[CalibrationError] = CalibrationError) -> None:
+    """Refuse more than :data:`MAX_CAMERAS` cameras, or a name that is not a safe file-name part and topic segment.
+
+    Camera names become topic segments (``/<cam>/image``) and file names (``boards/<cam>/``), so they follow
+    the session format's rule (:func:`~mvcap.formats.session_schema.is_camera_name`): ``cam/../x`` is refused.
+    """
+    if len(names) > MAX_CAMERAS:
+        raise error(f"{source}: {len(names)} cameras, more than the {MAX_CAMERAS}-camera limit (docs/limits.md)")
+    for name in names:
+        if not is_camera_name(name):
+            shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:77] + "..."
+            raise error(
+                f"{source}: camera name {shown} is not usable: use letters, digits, '_', '.', '-', starting with "
+                "a letter or digit (not 'truth' or 'tf')"
+            )
+
+
+def _name(name: object) -> object:
+    """A camera name as read: YAML and TOML read an unquoted ``0`` as a number, which names camera ``"0"``."""
+    return str(name) if isinstance(name, int) and not isinstance(name, bool) else name
+
+
+def _check_finite_rms(value: object, where: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+        raise CalibrationError(f"{where}: rms_px must be a finite number of pixels >= 0, got {value!r}")
+    return float(value)
+
+
 def rig_from_dict(document: object, source: str = "calibration") -> Rig:
-    """Build a rig from a calibration YAML document; errors name ``source``."""
+    """Build a rig from a calibration YAML document; errors name ``source``.
+
+    Unknown keys are refused (naming the key): a key mvcap does not read, such as ``fisheye: true``, would
+    otherwise be silently ignored.
+    """
     if not isinstance(document, dict) or not isinstance(document.get("cameras"), dict):
         raise CalibrationError(f"{source}: expected a mapping with a 'cameras' mapping")
+    unknown = [key for key in document if key not in _TOP_KEYS]
+    if unknown:
+        raise CalibrationError(f"{source}: unknown key {str(unknown[0])[:80]!r} (a calibration has units, cameras)")
     units = document.get("units", "m")
     if units != "m":
-        raise CalibrationError(f"{source}: units must be 'm' (metres), got {units!r}")
+        raise CalibrationError(f"{source}: units must be 'm' (metres), got {str(units)[:80]!r}")
     if not document["cameras"]:
         raise CalibrationError(f"{source}: no cameras")
+    check_camera_names([_name(name) for name in document["cameras"]], source)
     cameras = []
     for name, entry in document["cameras"].items():
         if not isinstance(entry, dict):
             raise CalibrationError(f"{source}: camera {name!r} must be a mapping")
+        unknown = [key for key in entry if key not in CAMERA_KEYS]
+        if unknown:
+            raise CalibrationError(
+                f"{source}: camera {name!r} has unknown key {str(unknown[0])[:80]!r} (mvcap reads "
+                f"{', '.join(CAMERA_KEYS)}; only OpenCV's pinhole model with its distortion is supported)"
+            )
         missing = [key for key in ("image_size", "K", "dist", "R", "t") if key not in entry]
         if missing:
             raise CalibrationError(f"{source}: camera {name!r} lacks {', '.join(missing)}")
+        rms_px = _check_finite_rms(entry.get("rms_px"), f"{source}: camera {name!r}")
         try:
             cameras.append(
                 Camera(
@@ -92,7 +149,7 @@ def rig_from_dict(document: object, source: str = "calibration") -> Rig:
                     dist=entry["dist"],
                     R=entry["R"],
                     t=entry["t"],
-                    rms_px=None if entry.get("rms_px") is None else float(entry["rms_px"]),
+                    rms_px=rms_px,
                 )
             )
         except (CalibrationError, TypeError, ValueError) as exc:
@@ -147,10 +204,10 @@ def load_anipose(path: str | Path, unit: str | float) -> Rig:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"{path}: not valid TOML ({exc})") from exc
+    tables = {key: table for key, table in document.items() if key != "metadata" and isinstance(table, dict)}
+    check_camera_names([_name(table.get("name", key)) for key, table in tables.items()], str(path))
     cameras = []
-    for key, table in document.items():
-        if key == "metadata" or not isinstance(table, dict):
-            continue
+    for key, table in tables.items():
         missing = [k for k in ("size", "matrix", "distortions", "rotation", "translation") if k not in table]
         if missing:
             raise CalibrationError(f"{path}: [{key}] lacks {', '.join(missing)}")

@@ -37,14 +37,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mvcap.files import MAX_IMAGE_PIXELS
 from mvcap.geometry.errors import CalibrationError
 from mvcap.validate import as_float_array
 
 __all__ = [
+    "MAX_IMAGE_SIDE",
     "CalibrationError",
     "Camera",
     "Rig",
 ]
+
+
+#: Largest image width or height of a camera, pixels (JPEG's own limit; PNG allows more, no camera has it).
+MAX_IMAGE_SIDE = 65535
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,6 +88,12 @@ class Camera:
         size = tuple(int(v) for v in self.image_size)
         if len(size) != 2 or min(size) <= 0 or list(size) != list(self.image_size):
             raise CalibrationError(f"{what}: image_size must be two positive integers, got {self.image_size!r}")
+        if max(size) > MAX_IMAGE_SIDE or size[0] * size[1] > MAX_IMAGE_PIXELS:
+            # No image of that size could be decoded (docs/limits.md), and sizes drive allocations downstream.
+            raise CalibrationError(
+                f"{what}: image_size {size[0]}x{size[1]} is over the limit ({MAX_IMAGE_SIDE} pixels a side, "
+                f"{MAX_IMAGE_PIXELS} pixels in all; docs/limits.md)"
+            )
         K = as_float_array(self.K, (3, 3), f"{what}: K", CalibrationError)
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
             raise CalibrationError(f"{what}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
