@@ -376,10 +376,10 @@ def board_from_dict(document: object, source: str = "board") -> Board:
     if not isinstance(document, dict):
         raise BoardError(f"{source}: expected a mapping of board keys (type, square_length, ...)")
     board_type = document.get("type")
-    if board_type not in BOARD_TYPES:
+    if not isinstance(board_type, str) or board_type not in BOARD_TYPES:  # a list or mapping is not hashable
         if "type" not in document:
             raise BoardError(f"{source}: missing key 'type' (one of {', '.join(BOARD_TYPES)})")
-        raise BoardError(f"{source}: type must be one of {', '.join(BOARD_TYPES)}, got {board_type!r}")
+        raise BoardError(f"{source}: type must be one of {', '.join(BOARD_TYPES)}, got {repr(board_type)[:80]}")
     required, optional = BOARD_TYPES[board_type]
     unknown = [str(key) for key in document if key not in required + optional]
     if unknown:
