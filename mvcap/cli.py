@@ -8,9 +8,11 @@ with exit code 2; an interrupt exits with 130.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -24,8 +26,22 @@ log = logging.getLogger("mvcap.cli")
 Handler = Callable[[argparse.Namespace], int]
 
 
+_FORCE_HELP = "replace an existing output that is not an earlier output of this command (never an input)"
+
+
 def _log_path_beside(output: Path) -> Path:
     return output.with_name(output.stem + ".log") if output.suffix else output / "mvcap.log"
+
+
+def _add_force(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--force", action="store_true", help=_FORCE_HELP)
+
+
+def _claim(outputs: Sequence[tuple[Path, str]], inputs: Sequence[Path | None], force: bool):
+    """The outputs checked, locked and cleaned of a killed run's debris, before any work (mvcap.outputs)."""
+    from mvcap.outputs import claim_outputs
+
+    return claim_outputs(outputs, inputs, force)
 
 
 def _load_calib(path: Path | None):
@@ -67,20 +83,25 @@ def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-frames", type=int, default=200, help="frames sampled per camera (default %(default)s)")
     parser.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the frame sampling (default %(default)s)")
+    _add_force(parser)
     parser.set_defaults(handler=_run_calibrate)
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
-    from mvcap.calibration.calibrate import board_from_cli, calibrate_boards
+    from mvcap.calibration.calibrate import board_from_cli, calibrate_boards, output_paths
 
+    paths = output_paths(args.output)
+    outputs = [(paths["calibration"], "calibration"), (paths["report"], "report"), (paths["mcap"], "calibration-mcap"),
+               (paths["log"], "log")] + ([(args.export_anipose, "anipose")] if args.export_anipose else [])
     flags = (args.type, args.squares, args.square_length, args.marker_length, args.dictionary, args.inner_corners)
-    board = board_from_cli(args.type, args.squares, args.square_length, args.marker_length, args.dictionary,
-                           args.legacy_pattern, args.inner_corners) if any(f is not None for f in flags) else None
-    report = calibrate_boards(
-        args.boards, args.output, board=board, intrinsics=_load_calib(args.intrinsics), origin=args.origin,
-        origin_frame=args.origin_frame, refine_intrinsics=not args.no_refine_intrinsics,
-        export_anipose=args.export_anipose, max_frames=args.max_frames, workers=args.workers, seed=args.seed,
-    )
+    with _claim(outputs, [args.boards, args.intrinsics], args.force):
+        board = board_from_cli(args.type, args.squares, args.square_length, args.marker_length, args.dictionary,
+                               args.legacy_pattern, args.inner_corners) if any(f is not None for f in flags) else None
+        report = calibrate_boards(
+            args.boards, args.output, board=board, intrinsics=_load_calib(args.intrinsics), origin=args.origin,
+            origin_frame=args.origin_frame, refine_intrinsics=not args.no_refine_intrinsics,
+            export_anipose=args.export_anipose, max_frames=args.max_frames, workers=args.workers, seed=args.seed,
+        )
     print(report)
     return 0
 
@@ -121,10 +142,16 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
                         help="hand size relative to the generic adult model (default %(default)s)")
     parser.add_argument("--side", choices=("right", "left"), default=defaults.side, help="which hand")
     parser.add_argument("--rig", type=Path, help="calibration YAML of the rig to simulate (default: generated)")
+    _add_force(parser)
     parser.set_defaults(handler=_run_simulate)
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    with _claim([(args.output, "session"), (_log_path_beside(args.output), "log")], [args.rig], args.force):
+        return _simulate(args)
+
+
+def _simulate(args: argparse.Namespace) -> int:
     from mvcap.progress import log_to_file
     from mvcap.sim.config import SimulationConfig
     from mvcap.sim.simulate import simulate_session
@@ -181,7 +208,8 @@ def _add_simulate_boards(subparsers: argparse._SubParsersAction) -> None:
                         "half for ChArUco)")
     parser.add_argument("--max-tilt", type=float, default=50.0,
                         help="largest board tilt from facing the cameras, degrees (default %(default)s)")
-    parser.add_argument("--overwrite", action="store_true", help="replace the contents of a non-empty OUTPUT")
+    parser.add_argument("--force", "--overwrite", dest="force", action="store_true",
+                        help=_FORCE_HELP + "; only the frames and YAML files of a rendering are removed from it")
     parser.set_defaults(handler=_run_simulate_boards)
 
 
@@ -190,16 +218,18 @@ def _run_simulate_boards(args: argparse.Namespace) -> int:
     from mvcap.progress import log_to_file
     from mvcap.sim.boards import render_boards
 
-    rig = _load_calib(args.rig)
-    board = load_board(args.board) if args.board else SAMPLE_BOARD
-    with log_to_file(args.output.with_name(args.output.name + ".log")):
-        log.info("mvcap %s simulate-boards -> %s", __version__, args.output)
-        summary = render_boards(
-            args.output, rig, board, n_poses=args.poses, seed=args.seed,
-            noise_sigma=args.noise, blur_sigma=args.blur, image_format=args.format, quality=args.quality,
-            invert=args.invert, mirror=args.mirror, min_visible_fraction=args.min_visible,
-            max_tilt_deg=args.max_tilt, rig_source=str(args.rig), overwrite=args.overwrite,
-        )
+    log_path = args.output.with_name(args.output.name + ".log")
+    with _claim([(args.output, "boards"), (log_path, "log")], [args.rig, args.board], args.force):
+        rig = _load_calib(args.rig)
+        board = load_board(args.board) if args.board else SAMPLE_BOARD
+        with log_to_file(log_path):
+            log.info("mvcap %s simulate-boards -> %s", __version__, args.output)
+            summary = render_boards(
+                args.output, rig, board, n_poses=args.poses, seed=args.seed,
+                noise_sigma=args.noise, blur_sigma=args.blur, image_format=args.format, quality=args.quality,
+                invert=args.invert, mirror=args.mirror, min_visible_fraction=args.min_visible,
+                max_tilt_deg=args.max_tilt, rig_source=str(args.rig), overwrite=args.force,
+            )
     print(summary)
     return 0
 
@@ -248,7 +278,8 @@ def _add_process(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                         help="override a stage parameter (repeatable), e.g. --set ik.max_nfev=50")
     parser.add_argument("-j", "--jobs", type=int, default=1, help="sessions processed in parallel (default 1)")
-    parser.add_argument("--force", action="store_true", help="re-run sessions whose run is up to date")
+    parser.add_argument("--force", action="store_true",
+                        help="re-run sessions whose run is up to date; " + _FORCE_HELP)
     parser.add_argument("--hand", choices=("right", "left"),
                         help="hand detector: the subject's hand to track (= --set keypoints2d.hand=...)")
     parser.add_argument("--camera-topic", action="append", default=[], metavar="CAM=TOPIC",
@@ -301,11 +332,14 @@ def _run_process(args: argparse.Namespace) -> int:
     sessions = _session_files(args.sessions)
     if args.jobs < 1:
         raise MvcapError(f"-j/--jobs must be at least 1, got {args.jobs}")
-    if len(sessions) == 1:
-        from mvcap.pipeline.runner import process_session
+    from mvcap.pipeline.runner import default_run_dir, process_session
 
-        summary = process_session(sessions[0], args.output, _pipeline_for(sessions[0], args), _load_calib(args.calib),
-                                  args.force, camera_topics=_camera_topics(args))
+    inputs = [*args.sessions, *sessions, args.calib, args.pipeline]
+    if len(sessions) == 1:
+        run_dir = args.output or default_run_dir(sessions[0])
+        with _claim([(run_dir, "run")], inputs, args.force):
+            summary = process_session(sessions[0], run_dir, _pipeline_for(sessions[0], args),
+                                      _load_calib(args.calib), args.force, camera_topics=_camera_topics(args))
         print(summary)
         return 130 if summary.interrupted else 0
     names = [s.stem for s in sessions]
@@ -313,13 +347,19 @@ def _run_process(args: argparse.Namespace) -> int:
         raise MvcapError("several sessions share a file name; their run folders would collide")
     parent = args.output or Path("runs")
     jobs = [(s, parent / s.stem, args, False) for s in sessions]
+    with _claim([(run_dir, "run") for _, run_dir, _, _ in jobs], inputs, args.force):
+        return _process_batch(jobs, args.jobs)
+
+
+def _process_batch(jobs: Sequence[tuple], n_jobs: int) -> int:
+    """Several sessions, each into its run folder (claimed by the caller), and the summary table."""
     started = time.perf_counter()
-    if args.jobs == 1:
+    if n_jobs == 1:
         summaries = [_process_one(*job) for job in jobs]
     else:
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        with ProcessPoolExecutor(max_workers=n_jobs) as pool:
             futures = [pool.submit(_process_one, *job) for job in jobs]
             summaries = []
             for future in futures:
@@ -366,6 +406,7 @@ def _add_import(subparsers: argparse._SubParsersAction) -> None:
     videos.add_argument("--passthrough", action="store_true", help="store MJPEG frames as they are")
     videos.add_argument("--max-frames", type=int, help="import at most this many frames per camera")
     _add_calib_options(videos, "--calib-format")
+    _add_force(videos)
     videos.set_defaults(handler=_run_import_videos)
 
     calib = kinds.add_parser("calib", help="a foreign calibration -> mvcap rig.yaml",
@@ -374,6 +415,7 @@ def _add_import(subparsers: argparse._SubParsersAction) -> None:
     calib.add_argument("files", type=Path, nargs="+", help="calibration file(s) or folder")
     calib.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write")
     _add_calib_options(calib, "--format")
+    _add_force(calib)
     calib.set_defaults(handler=_run_import_calib)
 
     bag = kinds.add_parser("ros2", help="a ROS 2 bag (MCAP storage) -> a session MCAP",
@@ -387,6 +429,7 @@ def _add_import(subparsers: argparse._SubParsersAction) -> None:
                      help="CameraInfo topic of a camera")
     bag.add_argument("--ros-time", choices=("header", "log"), default="header",
                      help="image time: the message header stamp (default) or the bag's log time")
+    _add_force(bag)
     bag.set_defaults(handler=_run_import_ros2)
 
 
@@ -411,7 +454,9 @@ def _run_import_videos(args: argparse.Namespace) -> int:
     from mvcap.formats.video_import import import_videos
     from mvcap.progress import log_to_file
 
-    with log_to_file(_log_path_beside(args.output)):
+    log_path = _log_path_beside(args.output)
+    with _claim([(args.output, "session"), (log_path, "log")], [*args.inputs, *args.calib], args.force), \
+            log_to_file(log_path):
         summary = import_videos(args.inputs, _foreign_calibration(args.calib, args), args.output, fps=args.fps,
                                 quality=args.quality, passthrough=args.passthrough, max_frames=args.max_frames,
                                 metadata={"command": " ".join(sys.argv)})
@@ -422,8 +467,9 @@ def _run_import_videos(args: argparse.Namespace) -> int:
 def _run_import_calib(args: argparse.Namespace) -> int:
     from mvcap.formats.rig_io import save_rig
 
-    rig = _foreign_calibration(args.files, args).to_rig()
-    save_rig(rig, args.output)
+    with _claim([(args.output, "calibration")], args.files, args.force):
+        rig = _foreign_calibration(args.files, args).to_rig()
+        save_rig(rig, args.output)
     print(f"{args.output}: {len(rig)} cameras ({', '.join(rig.names)})")
     return 0
 
@@ -432,7 +478,9 @@ def _run_import_ros2(args: argparse.Namespace) -> int:
     from mvcap.formats.ros2 import convert_ros2_bag, parse_camera_topics
     from mvcap.progress import log_to_file
 
-    with log_to_file(_log_path_beside(args.output)):
+    log_path = _log_path_beside(args.output)
+    with _claim([(args.output, "session"), (log_path, "log")], [args.bag, args.calib], args.force), \
+            log_to_file(log_path):
         summary = convert_ros2_bag(
             args.bag, args.output, parse_camera_topics(args.camera_topic) or None, rig=_load_calib(args.calib),
             camera_info_topics=parse_camera_topics(args.camera_info_topic, "--camera-info-topic") or None,
@@ -480,13 +528,17 @@ def _add_replay(subparsers: argparse._SubParsersAction) -> None:
                         help="override a stage parameter (repeatable)")
     parser.add_argument("-o", "--output", type=Path, help="new run folder (default <run folder>-replay-<stage>)")
     parser.add_argument("--only", action="store_true", help="re-run that stage alone, not the ones after it")
+    _add_force(parser)
     parser.set_defaults(handler=_run_replay)
 
 
 def _run_replay(args: argparse.Namespace) -> int:
     from mvcap.pipeline.replay import replay_run
 
-    summary = replay_run(args.run, args.stage, args.overrides, args.output, args.only)
+    # The default output depends on the stage only: claimed before the run is read.
+    run_dir = args.output or args.run.parent.with_name(f"{args.run.parent.name}-replay-{args.stage}")
+    with _claim([(run_dir, "run")], [args.run], args.force):
+        summary = replay_run(args.run, args.stage, args.overrides, run_dir, args.only, force=args.force)
     print(summary)
     return 130 if summary.interrupted else 0
 
@@ -571,8 +623,43 @@ def _configure_console_logging(verbose: bool, quiet: bool) -> None:
     root.setLevel(min(level, logging.INFO))  # the run's log file always gets INFO
 
 
+def _terminate(signum: int, frame: object) -> None:
+    """SIGTERM as Ctrl-C: the same clean-up (temporaries removed, or a partial run closed) and exit 130."""
+    raise KeyboardInterrupt
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """A KeyboardInterrupt, or the SystemError a C extension (numba's dispatcher) wraps one raised inside it in."""
+    while exc is not None:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        if not isinstance(exc, SystemError):
+            return False
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mvcap`` console script; returns the exit code."""
+    previous = None
+    with contextlib.suppress(ValueError):  # not the main thread (main() called from a thread): no signal handling
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # also while loading the modules, before any work
+        print("mvcap: interrupted", file=sys.stderr)
+        return 130
+    except SystemError as exc:
+        if not _interrupted(exc):
+            raise
+        print("mvcap: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     # One BLAS thread unless the user says otherwise (set before numpy loads): mvcap's linear algebra is many
     # small problems, where threads cost more than they give, and results then do not depend on the core count.
     for variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -588,9 +675,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MvcapError as exc:
         print(f"mvcap: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("mvcap: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:  # output piped into e.g. `head`, which closed it: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141

@@ -23,6 +23,7 @@ from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import rig_from_dict
 from mvcap.formats.session import Session
 from mvcap.geometry.camera import CalibrationError
+from mvcap.outputs import check_outputs
 from mvcap.pipeline.definition import Pipeline, PipelineError, pipeline_from_dict, with_overrides
 from mvcap.pipeline.runner import (
     BATCH_FRAMES,
@@ -110,6 +111,7 @@ def replay_run(
     only: bool = False,
     show_progress: bool = True,
     batch_frames: int = BATCH_FRAMES,
+    force: bool = False,
 ) -> RunSummary:
     """Re-run ``stage`` (and, unless ``only``, every later stage) from a run's recorded inputs.
 
@@ -127,8 +129,12 @@ def replay_run(
         Re-run that stage alone (``solve`` with its operators for pose/ik/solve).
     batch_frames : int
         Frames per batch (as in :func:`~mvcap.pipeline.runner.process_session`).
+    force : bool
+        Replace a ``run_dir`` that is not a run folder (:func:`mvcap.outputs.check_outputs`; never the input).
     """
     run_mcap = Path(run_mcap)
+    if run_dir is not None:  # checked before any reading; the default is checked once the stage is known
+        check_outputs([(Path(run_dir), "run")], [run_mcap], force)
     reader = McapReader(run_mcap)
     metadata = reader.metadata().get("mvcap.run")
     if metadata is None or "pipeline_yaml" not in metadata or "rig_yaml" not in metadata:
@@ -145,6 +151,7 @@ def replay_run(
     rerun = _stages_to_run(pipeline, stage, only)
     run_dir = Path(run_dir) if run_dir is not None else run_mcap.parent.with_name(
         f"{run_mcap.parent.name}-replay-{stage}")
+    check_outputs([(run_dir, "run")], [run_mcap], force)
     temporary = temporary_run_dir(run_dir)
     summary = RunSummary(str(run_mcap), run_dir)
     try:

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
 from pathlib import Path
 
 import yaml
 
 from mvcap import __version__
-from mvcap.errors import MvcapError
+from mvcap.outputs import replace_dir, temporary_dir
 from mvcap.pipeline.definition import Pipeline
 
 __all__ = [
@@ -55,25 +53,5 @@ def _folder_sha256(folder: Path) -> str:
 
 
 def temporary_run_dir(run_dir: Path) -> Path:
-    try:
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
-        temporary = run_dir.parent / f".{run_dir.name}.tmp-{os.getpid()}"
-        shutil.rmtree(temporary, ignore_errors=True)
-        temporary.mkdir()
-    except OSError as exc:
-        raise MvcapError(f"{run_dir}: cannot create the run folder ({exc.strerror or exc})") from exc
-    return temporary
-
-
-def replace_dir(temporary: Path, run_dir: Path) -> None:
-    if run_dir.exists():
-        old = run_dir.parent / f".{run_dir.name}.old-{os.getpid()}"
-        os.replace(run_dir, old)
-        os.replace(temporary, run_dir)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(temporary, run_dir)
-
-
-
-
+    """A fresh temporary sibling of ``run_dir`` to write the run into (:func:`mvcap.outputs.temporary_dir`)."""
+    return temporary_dir(run_dir)

@@ -38,6 +38,7 @@ from mvcap import __version__
 from mvcap.formats.rig_io import rig_to_dict
 from mvcap.formats.session import Session, SessionError, image_topic, keypoints_topic
 from mvcap.geometry.camera import Rig
+from mvcap.outputs import check_outputs
 from mvcap.pipeline.definition import (
     VIDEO_PIPELINE,
     Pipeline,
@@ -154,7 +155,11 @@ def _stack_frames(frames: list) -> Batch:
 
 
 class _Interrupt:
-    """Turn SIGINT/SIGTERM into a flag checked between batches, so the run can close its files cleanly."""
+    """Turn SIGINT/SIGTERM into a flag checked between batches, so the run can close its files cleanly.
+
+    A second signal raises KeyboardInterrupt: the run is abandoned and its temporary folder removed (nothing is
+    written), as the run's files may be mid-write.
+    """
 
     def __init__(self) -> None:
         self.requested = False
@@ -162,7 +167,7 @@ class _Interrupt:
 
     def __enter__(self) -> _Interrupt:
         def handler(signum: int, frame: object) -> None:
-            if self.requested:  # a second Ctrl-C: stop now
+            if self.requested:  # a second Ctrl-C: stop now, writing nothing
                 raise KeyboardInterrupt
             self.requested = True
             log.warning("interrupt received: finishing the current batch, then closing the run")
@@ -231,7 +236,8 @@ def process_session(
     calib : Rig, optional
         Calibration overriding the session's (for a bag: the rig giving the extrinsics).
     force : bool
-        Re-run even when the folder holds an up-to-date run of the same input, pipeline and version.
+        Re-run even when the folder holds an up-to-date run of the same input, pipeline and version, and replace
+        a ``run_dir`` that is not a run folder (:func:`mvcap.outputs.check_outputs`; never an input).
     camera_topics : mapping of str to str, optional
         For a ROS 2 bag: camera name -> image topic, over the pipeline's own ``camera_topics`` (default: the
         rule of docs/ros2.md).
@@ -242,6 +248,7 @@ def process_session(
 
     session_path = Path(session_path)
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(session_path)
+    check_outputs([(run_dir, "run")], [session_path], force)
     input_hash = file_sha256(session_path) if session_path.is_file() else _folder_sha256(session_path)
     if not is_ros2_bag(session_path):
         return _process(session_path, session_path, input_hash, run_dir, pipeline, calib, force, batch_frames)
@@ -405,37 +412,35 @@ def _main_pass(source: RunInput, rig: Rig, chain: _StageChain, writer: RunWriter
                n_batches: int) -> bool:
     """Every batch through every stage, its outputs, pass-through records, scene and metrics logged in time order.
 
-    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first.
+    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first. A
+    second signal raises KeyboardInterrupt (:class:`_Interrupt`).
     """
     passthrough = source.passthrough()
     pending_raw = next(passthrough, None)
     truth = _TruthMatcher(source.truth() if source.truth else iter(()), source.tolerance_ns)
     logged = _logged_topics(chain.stages)
-    try:
-        with _Interrupt() as interrupt:
-            for inputs in progress(source.batches(), total=n_batches, description="process"):
-                outputs = chain.run(inputs)
-                end_ns = _batch_end_ns(inputs)
-                while pending_raw is not None and pending_raw[2].log_time <= end_ns:
-                    writer.raw(*pending_raw)
-                    pending_raw = next(passthrough, None)
-                for spec in logged:
-                    if spec.topic in outputs and spec.topic not in source.recorded:
-                        writer.topic(spec, outputs[spec.topic])
-                if STATE.topic in outputs:
-                    matched = truth.match(outputs[STATE.topic]["timestamp_ns"])
-                    has_truth = bool(matched["matched"].any())
-                    writer.visualisation(outputs, matched["keypoints"] if has_truth else None)
-                    writer.metrics(metric_rows(rig, outputs, matched if has_truth else None))
-                    summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
-                summary.frames_total += len(next(iter(inputs.values()))["frame"])
-                if interrupt.requested:
-                    return True
-        while pending_raw is not None:
-            writer.raw(*pending_raw)
-            pending_raw = next(passthrough, None)
-    except KeyboardInterrupt:
-        return True
+    with _Interrupt() as interrupt:
+        for inputs in progress(source.batches(), total=n_batches, description="process"):
+            outputs = chain.run(inputs)
+            end_ns = _batch_end_ns(inputs)
+            while pending_raw is not None and pending_raw[2].log_time <= end_ns:
+                writer.raw(*pending_raw)
+                pending_raw = next(passthrough, None)
+            for spec in logged:
+                if spec.topic in outputs and spec.topic not in source.recorded:
+                    writer.topic(spec, outputs[spec.topic])
+            if STATE.topic in outputs:
+                matched = truth.match(outputs[STATE.topic]["timestamp_ns"])
+                has_truth = bool(matched["matched"].any())
+                writer.visualisation(outputs, matched["keypoints"] if has_truth else None)
+                writer.metrics(metric_rows(rig, outputs, matched if has_truth else None))
+                summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
+            summary.frames_total += len(next(iter(inputs.values()))["frame"])
+            if interrupt.requested:
+                return True
+    while pending_raw is not None:
+        writer.raw(*pending_raw)
+        pending_raw = next(passthrough, None)
     return False
 
 
