@@ -646,12 +646,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return _main(argv)
-    except KeyboardInterrupt:  # also while loading the modules, before any work
-        print("mvcap: interrupted", file=sys.stderr)
-        return 130
-    except SystemError as exc:
+    except (KeyboardInterrupt, SystemError) as exc:  # also while loading the modules, before any work
         if not _interrupted(exc):
             raise
+        previous = None
+        with contextlib.suppress(ValueError):
+            # Exiting: a further Ctrl-C must not turn the exit into a traceback or a death by SIGINT.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         print("mvcap: interrupted", file=sys.stderr)
         return 130
     finally:

@@ -26,6 +26,7 @@ import logging
 import os
 import re
 import shutil
+import signal
 import tomllib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
@@ -39,6 +40,7 @@ __all__ = [
     "OutputError",
     "check_outputs",
     "claim_outputs",
+    "discard_dir",
     "lock_path",
     "replace_dir",
     "temporary_dir",
@@ -145,7 +147,8 @@ def _run_folder_stray(path: Path) -> str | None:
     """None for an mvcap run folder holding only its own files, else what is wrong with it."""
     manifest = _yaml_mapping(path / "manifest.yaml")
     if manifest is None or "mvcap_version" not in manifest:
-        return "is not a run folder of mvcap (no readable manifest.yaml)"
+        first = min(entry.name for entry in path.iterdir())
+        return f"is not a run folder of mvcap (no readable manifest.yaml; it holds {first})"
     allowed = {name for name in manifest.get("outputs") or [] if isinstance(name, str)}
     pipeline = manifest.get("pipeline")
     for stage in (pipeline.get("stages") if isinstance(pipeline, dict) else None) or []:
@@ -375,6 +378,19 @@ def temporary_dir(path: Path) -> Path:
     except OSError as exc:
         raise OutputError(f"{path}: cannot create the output folder ({exc.strerror or exc})") from exc
     return temporary
+
+
+def discard_dir(temporary: Path) -> None:
+    """Remove a temporary output folder, with SIGINT and SIGTERM held back until it is gone (no half-removed debris).
+
+    A signal arriving meanwhile is delivered afterwards (as KeyboardInterrupt, the caller is unwinding anyway).
+    """
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        shutil.rmtree(temporary, ignore_errors=True)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def replace_dir(temporary: Path, path: Path) -> None:

@@ -23,7 +23,7 @@ from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import rig_from_dict
 from mvcap.formats.session import Session
 from mvcap.geometry.camera import CalibrationError
-from mvcap.outputs import check_outputs
+from mvcap.outputs import check_outputs, discard_dir
 from mvcap.pipeline.definition import Pipeline, PipelineError, pipeline_from_dict, with_overrides
 from mvcap.pipeline.runner import (
     BATCH_FRAMES,
@@ -164,9 +164,7 @@ def replay_run(
                     extra_metadata={"replay_of": str(run_mcap), "replayed_stages": ",".join(rerun)})
         replace_dir(temporary, run_dir)
     except BaseException:
-        import shutil
-
-        shutil.rmtree(temporary, ignore_errors=True)
+        discard_dir(temporary)
         raise
     return summary
 

@@ -23,7 +23,6 @@ import contextlib
 import json
 import logging
 import os
-import shutil
 import signal
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -38,7 +37,7 @@ from mvcap import __version__
 from mvcap.formats.rig_io import rig_to_dict
 from mvcap.formats.session import Session, SessionError, image_topic, keypoints_topic
 from mvcap.geometry.camera import Rig
-from mvcap.outputs import check_outputs
+from mvcap.outputs import check_outputs, discard_dir
 from mvcap.pipeline.definition import (
     VIDEO_PIPELINE,
     Pipeline,
@@ -287,7 +286,7 @@ def _process(session_path: Path, label: Path, input_hash: str, run_dir: Path, pi
             execute(source, rig, pipeline, stages, context, summary)
         replace_dir(temporary, run_dir)
     except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
+        discard_dir(temporary)
         raise
     return summary
 
