@@ -645,20 +645,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     with contextlib.suppress(ValueError):  # not the main thread (main() called from a thread): no signal handling
         previous = signal.signal(signal.SIGTERM, _terminate)
     try:
-        return _main(argv)
+        code = _main(argv)
     except (KeyboardInterrupt, SystemError) as exc:  # also while loading the modules, before any work
         if not _interrupted(exc):
             raise
-        previous = None
+        print("mvcap: interrupted", file=sys.stderr)
+        code = 130
+    if code == 130:  # interrupted (a partial run, or nothing): exiting, a further Ctrl-C must not kill us midway
         with contextlib.suppress(ValueError):
-            # Exiting: a further Ctrl-C must not turn the exit into a traceback or a death by SIGINT.
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        print("mvcap: interrupted", file=sys.stderr)
-        return 130
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    elif previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+    return code
 
 
 def _main(argv: Sequence[str] | None) -> int:

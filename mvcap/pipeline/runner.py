@@ -156,8 +156,9 @@ def _stack_frames(frames: list) -> Batch:
 class _Interrupt:
     """Turn SIGINT/SIGTERM into a flag checked between batches, so the run can close its files cleanly.
 
-    A second signal raises KeyboardInterrupt: the run is abandoned and its temporary folder removed (nothing is
-    written), as the run's files may be mid-write.
+    A second signal raises KeyboardInterrupt, which stops the batch in progress: the run is closed with the
+    batches done. Signals are held back while a batch's outputs are written (:func:`_signals_held`), so they never
+    land in the middle of a record.
     """
 
     def __init__(self) -> None:
@@ -166,7 +167,7 @@ class _Interrupt:
 
     def __enter__(self) -> _Interrupt:
         def handler(signum: int, frame: object) -> None:
-            if self.requested:  # a second Ctrl-C: stop now, writing nothing
+            if self.requested:  # a second Ctrl-C: stop now
                 raise KeyboardInterrupt
             self.requested = True
             log.warning("interrupt received: finishing the current batch, then closing the run")
@@ -179,6 +180,24 @@ class _Interrupt:
     def __exit__(self, *exc: object) -> None:
         for signum, previous in self._previous.items():
             signal.signal(signum, previous)
+
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back for the block (writing records); one that arrived meanwhile acts after it."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _is_interrupt(exc: BaseException) -> bool:
+    """A KeyboardInterrupt, or the SystemError numba's dispatcher wraps one raised inside compiled code in."""
+    while isinstance(exc, SystemError):
+        exc = exc.__cause__ or exc.__context__
+    return isinstance(exc, KeyboardInterrupt)
 
 
 
@@ -411,36 +430,52 @@ def _main_pass(source: RunInput, rig: Rig, chain: _StageChain, writer: RunWriter
                n_batches: int) -> bool:
     """Every batch through every stage, its outputs, pass-through records, scene and metrics logged in time order.
 
-    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first. A
-    second signal raises KeyboardInterrupt (:class:`_Interrupt`).
+    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first; a
+    second signal stops it at once (:class:`_Interrupt`), and the run holds the batches before it.
     """
     passthrough = source.passthrough()
     pending_raw = next(passthrough, None)
     truth = _TruthMatcher(source.truth() if source.truth else iter(()), source.tolerance_ns)
     logged = _logged_topics(chain.stages)
-    with _Interrupt() as interrupt:
-        for inputs in progress(source.batches(), total=n_batches, description="process"):
-            outputs = chain.run(inputs)
-            end_ns = _batch_end_ns(inputs)
-            while pending_raw is not None and pending_raw[2].log_time <= end_ns:
+    try:
+        with _Interrupt() as interrupt:
+            for inputs in progress(source.batches(), total=n_batches, description="process"):
+                outputs = chain.run(inputs)
+                with _signals_held():
+                    pending_raw = _write_batch(source, rig, writer, summary, inputs, outputs, logged, truth,
+                                               passthrough, pending_raw)
+                if interrupt.requested:
+                    return True
+        with _signals_held():
+            while pending_raw is not None:
                 writer.raw(*pending_raw)
                 pending_raw = next(passthrough, None)
-            for spec in logged:
-                if spec.topic in outputs and spec.topic not in source.recorded:
-                    writer.topic(spec, outputs[spec.topic])
-            if STATE.topic in outputs:
-                matched = truth.match(outputs[STATE.topic]["timestamp_ns"])
-                has_truth = bool(matched["matched"].any())
-                writer.visualisation(outputs, matched["keypoints"] if has_truth else None)
-                writer.metrics(metric_rows(rig, outputs, matched if has_truth else None))
-                summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
-            summary.frames_total += len(next(iter(inputs.values()))["frame"])
-            if interrupt.requested:
-                return True
-    while pending_raw is not None:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if not _is_interrupt(exc):
+            raise
+        return True
+    return False
+
+
+def _write_batch(source: RunInput, rig: Rig, writer: RunWriter, summary: RunSummary, inputs: Mapping[str, Batch],
+                 outputs: Mapping[str, Batch], logged: Sequence[TopicSpec], truth: _TruthMatcher,
+                 passthrough: Iterator, pending_raw: Any) -> Any:
+    """One batch's pass-through records (up to its time), stage outputs, scene and metrics; the next raw record."""
+    end_ns = _batch_end_ns(inputs)
+    while pending_raw is not None and pending_raw[2].log_time <= end_ns:
         writer.raw(*pending_raw)
         pending_raw = next(passthrough, None)
-    return False
+    for spec in logged:
+        if spec.topic in outputs and spec.topic not in source.recorded:
+            writer.topic(spec, outputs[spec.topic])
+    if STATE.topic in outputs:
+        matched = truth.match(outputs[STATE.topic]["timestamp_ns"])
+        has_truth = bool(matched["matched"].any())
+        writer.visualisation(outputs, matched["keypoints"] if has_truth else None)
+        writer.metrics(metric_rows(rig, outputs, matched if has_truth else None))
+        summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
+    summary.frames_total += len(next(iter(inputs.values()))["frame"])
+    return pending_raw
 
 
 def _log_figures(summary: RunSummary, timings: Mapping[str, float]) -> None:
