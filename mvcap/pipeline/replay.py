@@ -22,6 +22,7 @@ from mvcap.formats.mcap_io import McapReader
 from mvcap.formats.rig_io import rig_from_dict
 from mvcap.formats.session import Session
 from mvcap.geometry.camera import CalibrationError
+from mvcap.outputs import check_outputs, discard_dir
 from mvcap.pipeline.definition import Pipeline, PipelineError, pipeline_from_dict, with_overrides
 from mvcap.pipeline.runner import (
     BATCH_FRAMES,
@@ -109,6 +110,7 @@ def replay_run(
     only: bool = False,
     show_progress: bool = True,
     batch_frames: int = BATCH_FRAMES,
+    force: bool = False,
 ) -> RunSummary:
     """Re-run ``stage`` (and, unless ``only``, every later stage) from a run's recorded inputs.
 
@@ -126,8 +128,12 @@ def replay_run(
         Re-run that stage alone (``solve`` with its operators for pose/ik/solve).
     batch_frames : int
         Frames per batch (as in :func:`~mvcap.pipeline.runner.process_session`).
+    force : bool
+        Replace a ``run_dir`` that is not a run folder (:func:`mvcap.outputs.check_outputs`; never the input).
     """
     run_mcap = Path(run_mcap)
+    if run_dir is not None:  # checked before any reading; the default is checked once the stage is known
+        check_outputs([(Path(run_dir), "run")], [run_mcap], force)
     reader = McapReader(run_mcap)
     metadata = reader.metadata().get("mvcap.run")
     if metadata is None or "pipeline_yaml" not in metadata or "rig_yaml" not in metadata:
@@ -147,6 +153,7 @@ def replay_run(
     rerun = _stages_to_run(pipeline, stage, only)
     run_dir = Path(run_dir) if run_dir is not None else run_mcap.parent.with_name(
         f"{run_mcap.parent.name}-replay-{stage}")
+    check_outputs([(run_dir, "run")], [run_mcap], force)
     temporary = temporary_run_dir(run_dir)
     summary = RunSummary(str(run_mcap), run_dir)
     try:
@@ -159,9 +166,7 @@ def replay_run(
                     extra_metadata={"replay_of": str(run_mcap), "replayed_stages": ",".join(rerun)})
         replace_dir(temporary, run_dir)
     except BaseException:
-        import shutil
-
-        shutil.rmtree(temporary, ignore_errors=True)
+        discard_dir(temporary)
         raise
     return summary
 

@@ -23,7 +23,6 @@ import contextlib
 import json
 import logging
 import os
-import shutil
 import signal
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -38,6 +37,7 @@ from mvcap import __version__
 from mvcap.formats.rig_io import rig_to_dict
 from mvcap.formats.session import Session, SessionError, image_topic, keypoints_topic
 from mvcap.geometry.camera import Rig
+from mvcap.outputs import check_outputs, discard_dir
 from mvcap.pipeline.definition import (
     VIDEO_PIPELINE,
     Pipeline,
@@ -154,7 +154,12 @@ def _stack_frames(frames: list) -> Batch:
 
 
 class _Interrupt:
-    """Turn SIGINT/SIGTERM into a flag checked between batches, so the run can close its files cleanly."""
+    """Turn SIGINT/SIGTERM into a flag checked between batches, so the run can close its files cleanly.
+
+    A second signal raises KeyboardInterrupt, which stops the batch in progress: the run is closed with the
+    batches done. Signals are held back while a batch's outputs are written (:func:`_signals_held`), so they never
+    land in the middle of a record.
+    """
 
     def __init__(self) -> None:
         self.requested = False
@@ -175,6 +180,24 @@ class _Interrupt:
     def __exit__(self, *exc: object) -> None:
         for signum, previous in self._previous.items():
             signal.signal(signum, previous)
+
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back for the block (writing records); one that arrived meanwhile acts after it."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _is_interrupt(exc: BaseException) -> bool:
+    """A KeyboardInterrupt, or the SystemError numba's dispatcher wraps one raised inside compiled code in."""
+    while isinstance(exc, SystemError):
+        exc = exc.__cause__ or exc.__context__
+    return isinstance(exc, KeyboardInterrupt)
 
 
 
@@ -231,7 +254,8 @@ def process_session(
     calib : Rig, optional
         Calibration overriding the session's (for a bag: the rig giving the extrinsics).
     force : bool
-        Re-run even when the folder holds an up-to-date run of the same input, pipeline and version.
+        Re-run even when the folder holds an up-to-date run of the same input, pipeline and version, and replace
+        a ``run_dir`` that is not a run folder (:func:`mvcap.outputs.check_outputs`; never an input).
     camera_topics : mapping of str to str, optional
         For a ROS 2 bag: camera name -> image topic, over the pipeline's own ``camera_topics`` (default: the
         rule of docs/ros2.md).
@@ -242,6 +266,7 @@ def process_session(
 
     session_path = Path(session_path)
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(session_path)
+    check_outputs([(run_dir, "run")], [session_path], force)
     input_hash = file_sha256(session_path) if session_path.is_file() else _folder_sha256(session_path)
     if not is_ros2_bag(session_path):
         return _process(session_path, session_path, input_hash, run_dir, pipeline, calib, force, batch_frames)
@@ -280,7 +305,7 @@ def _process(session_path: Path, label: Path, input_hash: str, run_dir: Path, pi
             execute(source, rig, pipeline, stages, context, summary)
         replace_dir(temporary, run_dir)
     except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
+        discard_dir(temporary)
         raise
     return summary
 
@@ -405,7 +430,8 @@ def _main_pass(source: RunInput, rig: Rig, chain: _StageChain, writer: RunWriter
                n_batches: int) -> bool:
     """Every batch through every stage, its outputs, pass-through records, scene and metrics logged in time order.
 
-    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first.
+    Returns whether the run was interrupted (Ctrl-C or SIGTERM): the batch in progress is finished first; a
+    second signal stops it at once (:class:`_Interrupt`), and the run holds the batches before it.
     """
     passthrough = source.passthrough()
     pending_raw = next(passthrough, None)
@@ -415,28 +441,41 @@ def _main_pass(source: RunInput, rig: Rig, chain: _StageChain, writer: RunWriter
         with _Interrupt() as interrupt:
             for inputs in progress(source.batches(), total=n_batches, description="process"):
                 outputs = chain.run(inputs)
-                end_ns = _batch_end_ns(inputs)
-                while pending_raw is not None and pending_raw[2].log_time <= end_ns:
-                    writer.raw(*pending_raw)
-                    pending_raw = next(passthrough, None)
-                for spec in logged:
-                    if spec.topic in outputs and spec.topic not in source.recorded:
-                        writer.topic(spec, outputs[spec.topic])
-                if STATE.topic in outputs:
-                    matched = truth.match(outputs[STATE.topic]["timestamp_ns"])
-                    has_truth = bool(matched["matched"].any())
-                    writer.visualisation(outputs, matched["keypoints"] if has_truth else None)
-                    writer.metrics(metric_rows(rig, outputs, matched if has_truth else None))
-                    summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
-                summary.frames_total += len(next(iter(inputs.values()))["frame"])
+                with _signals_held():
+                    pending_raw = _write_batch(source, rig, writer, summary, inputs, outputs, logged, truth,
+                                               passthrough, pending_raw)
                 if interrupt.requested:
                     return True
-        while pending_raw is not None:
-            writer.raw(*pending_raw)
-            pending_raw = next(passthrough, None)
-    except KeyboardInterrupt:
+        with _signals_held():
+            while pending_raw is not None:
+                writer.raw(*pending_raw)
+                pending_raw = next(passthrough, None)
+    except (KeyboardInterrupt, SystemError) as exc:
+        if not _is_interrupt(exc):
+            raise
         return True
     return False
+
+
+def _write_batch(source: RunInput, rig: Rig, writer: RunWriter, summary: RunSummary, inputs: Mapping[str, Batch],
+                 outputs: Mapping[str, Batch], logged: Sequence[TopicSpec], truth: _TruthMatcher,
+                 passthrough: Iterator, pending_raw: Any) -> Any:
+    """One batch's pass-through records (up to its time), stage outputs, scene and metrics; the next raw record."""
+    end_ns = _batch_end_ns(inputs)
+    while pending_raw is not None and pending_raw[2].log_time <= end_ns:
+        writer.raw(*pending_raw)
+        pending_raw = next(passthrough, None)
+    for spec in logged:
+        if spec.topic in outputs and spec.topic not in source.recorded:
+            writer.topic(spec, outputs[spec.topic])
+    if STATE.topic in outputs:
+        matched = truth.match(outputs[STATE.topic]["timestamp_ns"])
+        has_truth = bool(matched["matched"].any())
+        writer.visualisation(outputs, matched["keypoints"] if has_truth else None)
+        writer.metrics(metric_rows(rig, outputs, matched if has_truth else None))
+        summary.frames_solved += int(outputs[STATE.topic]["solved"].sum())
+    summary.frames_total += len(next(iter(inputs.values()))["frame"])
+    return pending_raw
 
 
 def _log_figures(summary: RunSummary, timings: Mapping[str, float]) -> None:
