@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mvcap import __version__
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, shorten
 
 log = logging.getLogger("mvcap.cli")
 
@@ -277,6 +277,11 @@ def _process_one(session: Path, run_dir: Path | None, args: argparse.Namespace, 
                                show_progress, camera_topics=_camera_topics(args))
     except MvcapError as exc:
         return RunSummary(str(session), run_dir or default_run_dir(session), error=str(exc))
+    except Exception as exc:  # a bug, not the user's mistake: still one row, and the other sessions still run
+        log.debug("%s: internal error", session, exc_info=True)
+        return RunSummary(str(session), run_dir or default_run_dir(session),
+                          error=f"internal error ({type(exc).__name__}: {shorten(str(exc), repr_=False)}); "
+                          "please report it (-v shows the traceback)")
 
 
 def _camera_topics(args: argparse.Namespace) -> dict[str, str] | None:
@@ -311,6 +316,9 @@ def _run_process(args: argparse.Namespace) -> int:
     names = [s.stem for s in sessions]
     if len(set(names)) != len(names):
         raise MvcapError("several sessions share a file name; their run folders would collide")
+    if args.pipeline is not None:
+        # The one definition every session runs: a mistake in it (or in --set) is one line, before any work.
+        _pipeline_for(sessions[0], args)
     parent = args.output or Path("runs")
     jobs = [(s, parent / s.stem, args, False) for s in sessions]
     started = time.perf_counter()
@@ -319,11 +327,17 @@ def _run_process(args: argparse.Namespace) -> int:
     else:
         from concurrent.futures import ProcessPoolExecutor
 
+        from mvcap.pipeline.runner import RunSummary
+
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
             futures = [pool.submit(_process_one, *job) for job in jobs]
             summaries = []
-            for future in futures:
-                summary = future.result()
+            for job, future in zip(jobs, futures, strict=True):
+                try:
+                    summary = future.result()
+                except Exception as exc:  # the worker died (e.g. killed for memory): that session's row
+                    summary = RunSummary(str(job[0]), job[1], error=f"worker failed ({type(exc).__name__}: "
+                                         f"{shorten(str(exc), repr_=False)})")
                 log.info("%s", summary)
                 summaries.append(summary)
     print(_summary_table(summaries, time.perf_counter() - started))
@@ -333,7 +347,7 @@ def _run_process(args: argparse.Namespace) -> int:
 def _summary_table(summaries: Sequence, wall_s: float) -> str:
     rows = [("session", "frames solved", "status", "time s")]
     for s in summaries:
-        status = "FAILED: " + s.error if s.error else "up to date" if s.skipped else (
+        status = "FAILED: " + _one_line(s.error, 500) if s.error else "up to date" if s.skipped else (
             "interrupted" if s.interrupted else "ok")
         rows.append((s.session, f"{s.frames_solved}/{s.frames_total}" if not (s.error or s.skipped) else "-",
                      status, f"{s.wall_time_s:.1f}"))
@@ -571,6 +585,12 @@ def _configure_console_logging(verbose: bool, quiet: bool) -> None:
     root.setLevel(min(level, logging.INFO))  # the run's log file always gets INFO
 
 
+def _one_line(message: str, limit: int = 2000) -> str:
+    """An error message as one line of bounded length (its values are shortened where made; this is the net)."""
+    line = " ".join(message.splitlines())
+    return line if len(line) <= limit else f"{line[: limit // 2]} ... {line[-limit // 2:]}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mvcap`` console script; returns the exit code."""
     # One BLAS thread unless the user says otherwise (set before numpy loads): mvcap's linear algebra is many
@@ -586,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return handler(args)
     except MvcapError as exc:
-        print(f"mvcap: error: {exc}", file=sys.stderr)
+        print(f"mvcap: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("mvcap: interrupted", file=sys.stderr)

@@ -68,7 +68,7 @@ def test_chain_check_refuses_a_stage_reading_an_unwritten_topic():
         (lambda d: d["stages"].append({"stage": "teleport"}), "unknown stage 'teleport'"),
         (lambda d: d["stages"][3].update(method="magic"), "stage 'triangulate' has no method 'magic'"),
         (lambda d: d["stages"][3]["params"].update(views=3), "triangulate \\(dlt\\) has no parameter views"),
-        (lambda d: d["stages"][3]["params"].update(min_views="two"), "triangulate.min_views must be int"),
+        (lambda d: d["stages"][3]["params"].update(min_views="two"), r"triangulate.min_views \(dlt\) must be an integer in \[2, 256\], got 'two'"),
         (lambda d: d.update(seed="x"), "seed must be an integer"),
         (lambda d: d.update(colour="red"), "unknown key colour"),
     ],

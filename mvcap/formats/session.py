@@ -30,7 +30,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, shorten
 from mvcap.formats.foxglove import WORLD_FRAME
 from mvcap.formats.mcap_reader import ChannelInfo, DecodedMessage, McapFormatError, McapReader
 from mvcap.formats.session_schema import (
@@ -318,21 +318,38 @@ def _median_time(times: list[int]) -> int:
 # Reading
 
 
-def _numbers(value: Any, shape: tuple[int, ...], where: str, what: str) -> np.ndarray:
-    """A JSON list of numbers (null entries become NaN rows) as a float array of ``shape``."""
+#: Largest pixel coordinate a keypoint may have (|u|, |v|): detections lie in or near the image, and beyond
+#: this the undistortion's and triangulation's polynomials would overflow to inf, which no output can hold.
+MAX_PIXEL = 1e7
+
+
+def _numbers(value: Any, shape: tuple[int, ...], where: str, what: str,
+             bounds: tuple[float, float] | None = None) -> np.ndarray:
+    """A JSON list of numbers (null entries become NaN rows) as a float array of ``shape``.
+
+    The numbers given must be finite (JSON's ``1e400`` reads as inf, ``NaN`` as not-a-number: null says
+    "missing") and, with ``bounds``, within them.
+    """
     if not isinstance(value, list) or len(value) != shape[0]:
         raise SessionError(f"{where}: '{what}' must be a list of {shape[0]} entries")
     filler = math.nan if len(shape) == 1 else [math.nan] * shape[1]
     rows = [filler if entry is None else entry for entry in value]
     try:
         raw = np.array(rows)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise SessionError(f"{where}: '{what}' entries must be numbers or null") from exc
     if raw.shape != shape or raw.dtype.kind not in "iuf":
         raise SessionError(
             f"{where}: '{what}' must be {shape[0]} entries of {shape[1:] or 'one'} numbers or null"
         )
-    return raw.astype(np.float64)
+    raw = raw.astype(np.float64)
+    given = raw[np.array([entry is not None for entry in value])]
+    if not np.isfinite(given).all():
+        raise SessionError(f"{where}: '{what}' must be finite numbers or null, got {given[~np.isfinite(given)][0]}")
+    if bounds is not None and given.size and not (bounds[0] <= given.min() and given.max() <= bounds[1]):
+        bad = given[(given < bounds[0]) | (given > bounds[1])][0]
+        raise SessionError(f"{where}: '{what}' must lie in [{bounds[0]:g}, {bounds[1]:g}], got {bad:g}")
+    return raw
 
 
 def _booleans(value: Any, where: str, what: str) -> np.ndarray:
@@ -349,8 +366,8 @@ def _frame_number(obj: Any, where: str) -> int:
     if not isinstance(obj, dict):
         raise SessionError(f"{where}: expected a JSON object")
     frame = obj.get("frame")
-    if isinstance(frame, bool) or not isinstance(frame, int):
-        raise SessionError(f"{where}: 'frame' must be an integer")
+    if isinstance(frame, bool) or not isinstance(frame, int) or not 0 <= frame < 2**63:
+        raise SessionError(f"{where}: 'frame' must be an integer in [0, 2^63)")
     return frame
 
 
@@ -645,8 +662,12 @@ class Session:
                     continue
                 where = f"{self.path}: {topic} at log time {time}"
                 source_frames[c] = _frame_number(message, where)
-                points[c] = _numbers(message.get("points"), (N_KEYPOINTS, 2), where, "points")
-                scores[c] = _numbers(message.get("scores"), (N_KEYPOINTS,), where, "scores")
+                named = message.get("camera", cameras[c])
+                if named != cameras[c]:  # the message of another camera on this one's topic
+                    raise SessionError(f"{where}: 'camera' is {shorten(named)}, not {cameras[c]!r} (the topic's)")
+                points[c] = _numbers(message.get("points"), (N_KEYPOINTS, 2), where, "points",
+                                     (-MAX_PIXEL, MAX_PIXEL))
+                scores[c] = _numbers(message.get("scores"), (N_KEYPOINTS,), where, "scores", (0.0, 1.0))
             present = camera_times >= 0
             yield MultiViewFrame(
                 index=index,

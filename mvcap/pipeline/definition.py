@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, shorten
 from mvcap.files import read_yaml
 from mvcap.formats.session import Session
 from mvcap.pipeline.stages import (
@@ -108,29 +108,56 @@ class Pipeline:
         raise PipelineError(f"pipeline {self.name!r} has no stage {slot!r}")
 
 
+#: The seed feeds numpy's SeedSequence (non-negative) and the GA's 64-bit generator; int64 keeps it in every array.
+MAX_SEED = 2**63 - 1
+#: A pipeline's name is one line of the run log and the manifest; its description a paragraph.
+MAX_NAME_CHARS, MAX_DESCRIPTION_CHARS = 200, 10_000
+
+
+def _one_line_text(document: dict, key: str, default: str, limit: int, source: str) -> str:
+    value = document.get(key, default)
+    if not isinstance(value, str | int | float | None) or isinstance(value, bool) or len(str(value)) > limit \
+            or (key == "name" and ("\n" in str(value) or "\0" in str(value))):
+        lines = "one line of " if key == "name" else ""
+        raise PipelineError(f"{source}: {key} must be {lines}text of at most {limit} characters, "
+                            f"got {shorten(value)}")
+    return str(value)  # (a YAML null was always read as "None": kept, so no definition's config hash changes)
+
+
 def pipeline_from_dict(document: object, source: str) -> Pipeline:
+    """Validate a pipeline definition (a parsed YAML mapping): every field, every stage and every parameter.
+
+    The one check for a user's pipeline YAML, ``--set`` overrides and the recorded pipeline of a received run
+    (``mvcap replay``): stage parameters against their declarations
+    (:func:`~mvcap.pipeline.stages.params.check_params`), so e.g. a file name can never lead out of the run.
+    """
     if not isinstance(document, dict) or not isinstance(document.get("stages"), list):
         raise PipelineError(f"{source}: expected a mapping with a 'stages' list")
-    unknown = sorted(set(document) - {"name", "description", "seed", "stages", "camera_topics"})
+    unknown = sorted(str(key) for key in set(document) - {"name", "description", "seed", "stages", "camera_topics"})
     if unknown:
-        raise PipelineError(f"{source}: unknown key {', '.join(unknown)}")
+        raise PipelineError(f"{source}: unknown key {shorten(', '.join(unknown), repr_=False)}")
     seed = document.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool):
-        raise PipelineError(f"{source}: seed must be an integer, got {seed!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+        raise PipelineError(f"{source}: seed must be an integer in [0, 2^63 - 1], got {shorten(seed)}")
     stages = []
     for entry in document["stages"]:
         if not isinstance(entry, dict) or "stage" not in entry:
-            raise PipelineError(f"{source}: each stage needs 'stage' (and optionally 'method', 'params'): {entry!r}")
-        extra = sorted(set(entry) - {"stage", "method", "params"})
+            raise PipelineError(f"{source}: each stage needs 'stage' (and optionally 'method', 'params'): "
+                                f"{shorten(entry)}")
+        extra = sorted(str(key) for key in set(entry) - {"stage", "method", "params"})
         if extra:
-            raise PipelineError(f"{source}: stage {entry['stage']!r} has unknown key {', '.join(extra)}")
-        slot = str(entry["stage"])
+            raise PipelineError(f"{source}: stage {shorten(entry['stage'])} has unknown key "
+                                f"{shorten(', '.join(extra), repr_=False)}")
+        slot = entry["stage"]
         methods = sorted(m for s, m in STAGE_CLASSES if s == slot)
-        if not methods:
-            raise PipelineError(f"{source}: unknown stage {slot!r} (stages: {', '.join(SLOTS)})")
-        method = str(entry.get("method", methods[0]))
-        if (slot, method) not in STAGE_CLASSES:
-            raise PipelineError(f"{source}: stage {slot!r} has no method {method!r} (methods: {', '.join(methods)})")
+        if not isinstance(slot, str) or not methods:
+            raise PipelineError(f"{source}: unknown stage {shorten(slot)} (stages: {', '.join(SLOTS)})")
+        method = entry.get("method", methods[0])
+        if not isinstance(method, str) or (slot, method) not in STAGE_CLASSES:
+            raise PipelineError(f"{source}: stage {slot!r} has no method {shorten(method)} "
+                                f"(methods: {', '.join(methods)})")
+        if any(config.slot == slot for config in stages):  # here, not after: a list of 10^6 entries stops at once
+            raise PipelineError(f"{source}: a stage appears twice: {[*(c.slot for c in stages), slot]}")
         params = entry.get("params") or {}
         if not isinstance(params, dict):
             raise PipelineError(f"{source}: params of stage {slot!r} must be a mapping")
@@ -146,8 +173,9 @@ def pipeline_from_dict(document: object, source: str) -> Pipeline:
         camera_topics = parse_camera_topics(document.get("camera_topics") or {}, f"{source}: camera_topics")
     except MvcapError as exc:
         raise PipelineError(str(exc)) from exc
-    pipeline = Pipeline(str(document.get("name", Path(source).stem)), seed, tuple(stages),
-                        str(document.get("description", "")), camera_topics)
+    name = _one_line_text(document, "name", Path(source).stem, MAX_NAME_CHARS, source)
+    description = _one_line_text(document, "description", "", MAX_DESCRIPTION_CHARS, source)
+    pipeline = Pipeline(name, seed, tuple(stages), description, camera_topics)
     validate(pipeline, source)
     return pipeline
 
@@ -163,25 +191,26 @@ def with_overrides(pipeline: Pipeline, assignments: Iterable[str], source: str =
     for assignment in assignments:
         key, sep, raw = assignment.partition("=")
         slot, dot, name = key.strip().partition(".")
+        quoted = shorten(assignment)
         if sep and slot == "seed" and not dot:
             try:
                 document["seed"] = int(raw)
             except ValueError as exc:
-                raise PipelineError(f"{source} {assignment!r}: seed must be an integer") from exc
+                raise PipelineError(f"{source} {quoted}: seed must be an integer") from exc
             continue
         if not sep or not dot or not name:
-            raise PipelineError(f"{source} {assignment!r}: expected stage.param=value (or seed=N)")
+            raise PipelineError(f"{source} {quoted}: expected stage.param=value (or seed=N)")
         entries = [e for e in document["stages"] if e["stage"] == slot]
         if not entries:
-            raise PipelineError(f"{source} {assignment!r}: the pipeline has no stage {slot!r} "
+            raise PipelineError(f"{source} {quoted}: the pipeline has no stage {shorten(slot)} "
                                 f"(stages: {', '.join(e['stage'] for e in document['stages'])})")
         try:
             value = yaml.safe_load(raw)
         except yaml.YAMLError as exc:
-            raise PipelineError(f"{source} {assignment!r}: cannot parse the value") from exc
+            raise PipelineError(f"{source} {quoted}: cannot parse the value") from exc
         if name == "method":
             entries[0]["method"] = value
-            known = STAGE_CLASSES.get((slot, value))
+            known = STAGE_CLASSES.get((slot, value)) if isinstance(value, str) else None
             entries[0]["params"] = {k: v for k, v in entries[0]["params"].items() if known and k in known.defaults}
         else:
             entries[0]["params"][name] = value

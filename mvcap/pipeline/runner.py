@@ -35,6 +35,7 @@ import numpy as np
 import yaml
 
 from mvcap import __version__
+from mvcap.errors import MvcapError
 from mvcap.formats.rig_io import rig_to_dict
 from mvcap.formats.session import Session, SessionError, image_topic, keypoints_topic
 from mvcap.geometry.camera import Rig
@@ -339,7 +340,7 @@ def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Sta
     assert out is not None
     started = time.perf_counter()
     log.info("mvcap %s: pipeline %s on %s (%d cameras)", __version__, pipeline.name, source.label, len(rig))
-    chain = _StageChain(stages, source.recorded)
+    chain = _StageChain(stages, source.recorded, source.label)
     n_batches = -(-source.n_frames_hint // source.batch_frames)
     _first_pass(source, chain, n_batches)
     writer = _open_run_mcap(out / "run.mcap", source, rig, pipeline, extra_metadata)
@@ -361,15 +362,20 @@ def execute(source: RunInput, rig: Rig, pipeline: Pipeline, stages: Sequence[Sta
 class _StageChain:
     """The stages in order, timed: a batch of inputs through all of them, or through those before one."""
 
-    def __init__(self, stages: Sequence[Stage], recorded: Mapping[str, Batch]) -> None:
-        self.stages, self.recorded = list(stages), dict(recorded)
+    def __init__(self, stages: Sequence[Stage], recorded: Mapping[str, Batch], label: str = "") -> None:
+        self.stages, self.recorded, self.label = list(stages), dict(recorded), label
         self.timings = {stage.slot: 0.0 for stage in stages}
 
     def run(self, inputs: Mapping[str, Batch], upto: Sequence[Stage] | None = None) -> dict[str, Batch]:
         outputs = self.recorded | dict(inputs)
         for stage in self.stages if upto is None else upto:
             begin = time.perf_counter()
-            outputs |= stage.process(outputs)
+            try:
+                outputs |= stage.process(outputs)
+            except MvcapError as exc:
+                # A value of the input the stage cannot use (e.g. the geometry's "scores must be finite"): the
+                # line names the input file and the stage, which the layers below do not know.
+                raise MvcapError(f"{self.label}: stage {stage.slot} ({stage.method}): {exc}") from exc
             self.timings[stage.slot] += time.perf_counter() - begin
         return outputs
 

@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mvcap.errors import MvcapError
+from mvcap.errors import MvcapError, shorten
 
 __all__ = ["Batch", "Field", "TopicSpec", "concat_batches", "slice_batch"]
 
@@ -141,12 +141,19 @@ class TopicSpec:
             yield time_ns, message
 
     def batch(self, messages: Sequence[dict[str, Any]], n_cameras: int, source: str = "run") -> Batch:
-        """Inverse of :meth:`messages`: stack decoded messages into a batch (``null`` -> NaN)."""
+        """Inverse of :meth:`messages`: stack decoded messages into a batch (``null`` -> NaN).
+
+        Every message must match the declaration: each field of its per-frame shape (only ``"*"`` dimensions
+        vary), numbers finite or null, integers within int64; else one :class:`~mvcap.errors.MvcapError` naming
+        ``source`` (the run file), the topic and the field.
+        """
         try:
             out: Batch = {
                 "frame": np.array([m["frame"] for m in messages], dtype=np.int64),
                 "timestamp_ns": np.array([m["timestamp_ns"] for m in messages], dtype=np.int64),
             }
+            if out["frame"].ndim != 1 or out["timestamp_ns"].ndim != 1:
+                raise ValueError("frame and timestamp_ns must be integers")
             for f in self.fields:
                 values = [m[f.name] for m in messages]
                 ragged = max((len(v) for v in values), default=0) if "*" in f.shape else 0
@@ -155,13 +162,36 @@ class TopicSpec:
                     array = np.full(shape, np.nan)
                     for i, v in enumerate(values):
                         row = np.array(_none_to_nan(v), dtype=np.float64)
+                        if row.ndim != len(shape) - 1 or any(n != d for n, d, declared in
+                                                             zip(row.shape, shape[1:], f.shape, strict=True)
+                                                             if declared != "*"):
+                            raise ValueError(f"{f.name} has shape {row.shape}, not {_shape_text(f, n_cameras)}")
+                        if np.isinf(row).any():
+                            raise ValueError(f"{f.name} holds an infinite number")
                         array[(i, *(slice(0, n) for n in row.shape))] = row  # scalar fields too
                 else:
-                    array = np.array(values, dtype=_DTYPES[f.kind]).reshape(shape)
+                    if f.kind == "bool" and not all(_all_bool(v) for v in values):
+                        raise ValueError(f"{f.name} must hold true or false")
+                    array = np.array(values, dtype=_DTYPES[f.kind])
+                    if array.shape != shape:
+                        raise ValueError(f"{f.name} has shape {array.shape[1:]}, not {_shape_text(f, n_cameras)}")
                 out[f.name] = array
-        except (KeyError, TypeError, ValueError) as exc:
-            raise MvcapError(f"{source}: messages on {self.topic} do not match {self.schema_name} ({exc})") from exc
+            if self.per_camera_names and any(len(m["cameras"]) != n_cameras for m in messages):
+                raise ValueError(f"a message names other than the run's {n_cameras} cameras")
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise MvcapError(f"{source}: messages on {self.topic} do not match {self.schema_name} "
+                             f"({shorten(str(exc), repr_=False)})") from exc
         return out
+
+
+def _shape_text(spec: Field, n_cameras: int) -> str:
+    return "(" + ", ".join(str(n_cameras) if d == "C" else str(d) for d in spec.shape) + ")"
+
+
+def _all_bool(values: Any) -> bool:
+    if isinstance(values, list):
+        return all(_all_bool(v) for v in values)
+    return isinstance(values, bool)
 
 
 def _none_to_nan(values: Any) -> Any:

@@ -9,16 +9,17 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mvcap.errors import MvcapError
 from mvcap.geometry.camera import Rig
 from mvcap.hand.model import HandModel
 from mvcap.hand.objective import FitProblem
+from mvcap.pipeline.stages.params import Param, ParameterError, check_params
 from mvcap.pipeline.topics import Batch, TopicSpec
 
 __all__ = [
     "SESSION",
     "IkOperator",
     "OperatorStage",
+    "Param",
     "ParameterError",
     "PoseOperator",
     "SessionWideStage",
@@ -29,10 +30,6 @@ __all__ = [
 ]
 
 SESSION = "session"  # pseudo-topic: the recorded session itself (multi-view frames of 2D keypoints)
-
-
-class ParameterError(MvcapError, ValueError):
-    """A stage parameter has the wrong type or value; the message names the stage, the parameter and the value."""
 
 
 @dataclass
@@ -57,7 +54,9 @@ class Stage:
     A stage reads the topics named in ``reads`` (or :data:`SESSION`, the recorded session) from the batches
     the runner gives it and returns the topics declared in ``writes``, arrays with a leading frame axis; it never
     touches MCAP or the run folder's other files (the runner logs every declared output). ``defaults`` declares
-    every parameter with its default, which also gives its type (:func:`check_params`). ``operators`` declares
+    every parameter: its default and the values it takes (a :class:`~mvcap.pipeline.stages.params.Param`: kind,
+    range, null or not), against which :func:`check_params` checks every pipeline YAML, ``--set`` and recorded
+    pipeline; :meth:`check_together` checks what one parameter's range cannot say alone. ``operators`` declares
     the other stages it composes, by slot, with the protocol each must follow: the solve stage composes a
     :class:`PoseOperator` and an :class:`IkOperator`, and the runner builds and hands them to it like any
     stage's inputs.
@@ -71,7 +70,8 @@ class Stage:
             # Each keypoint at the midpoint of the two closest rays of its views.
 
             method = "midpoint"
-            defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
+            # At least two rays meet; 256 is beyond any rig (and keeps the count a small integer).
+            defaults: ClassVar[dict[str, Param]] = {"min_views": integer(2, 2, 256)}
 
             def process(self, inputs):
                 normalized = inputs[NORMALIZED.topic]
@@ -79,13 +79,15 @@ class Stage:
                 return {POINTS3D.topic: frame_header(normalized) | {"points": points, ...}}
 
     after which a pipeline YAML selects it with ``- {stage: triangulate, method: midpoint, params:
-    {min_views: 3}}``, ``--set triangulate.min_views=3`` overrides its parameter, and
-    ``tests/test_stage_contract.py`` checks its outputs against ``writes``.
+    {min_views: 3}}``, ``--set triangulate.min_views=3`` overrides its parameter (``min_views=1`` is refused:
+    ``triangulate.min_views (midpoint) must be an integer in [2, 256], got 1``), ``tests/test_parameters.py``
+    checks every declared range and ``tests/test_stage_contract.py`` its outputs against ``writes``. A range
+    says why in a comment: what the method needs, or what memory allows.
     """
 
     slot: ClassVar[str]
     method: ClassVar[str]
-    defaults: ClassVar[dict[str, Any]] = {}
+    defaults: ClassVar[dict[str, Param]] = {}
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[TopicSpec, ...]] = ()
     #: slot -> protocol of the stages this one composes (built before it, passed to ``__init__``).
@@ -102,6 +104,10 @@ class Stage:
             if not isinstance(given, protocol):
                 raise ParameterError(f"{self.slot} ({self.method}) needs a {slot} stage that is a "
                                      f"{protocol.__name__}, got {type(given).__name__}")
+
+    @classmethod
+    def check_together(cls, params: Mapping[str, Any]) -> None:
+        """Refuse (:class:`ParameterError`) combinations of parameters that are each in range but unusable together."""
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         raise NotImplementedError
@@ -150,30 +156,6 @@ class IkOperator(OperatorStage):
               seeds: np.ndarray, seed: int) -> np.ndarray:
         """Joint angles (20,) for the fixed pose, from ``angles`` (20,); ``seeds`` (S, 20) are other starts."""
         raise NotImplementedError
-
-
-def check_params(stage: type[Stage], params: Mapping[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(params) - set(stage.defaults))
-    if unknown:
-        known = ", ".join(sorted(stage.defaults)) or "none"
-        raise ParameterError(f"{stage.slot} ({stage.method}) has no parameter {', '.join(unknown)} (known: {known})")
-    checked = dict(stage.defaults)
-    for name, value in params.items():
-        default = stage.defaults[name]
-        if isinstance(default, float) and isinstance(value, str):
-            # YAML 1.1 (PyYAML) reads 1e-5 as a string: accept any float literal for float parameters.
-            try:
-                value = float(value)
-            except ValueError:
-                pass
-        if default is not None and value is not None:
-            expected = (int, float) if isinstance(default, float) else type(default)
-            if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, expected):
-                raise ParameterError(
-                    f"{stage.slot}.{name} must be {type(default).__name__}, got {value!r}")
-            value = float(value) if isinstance(default, float) else value
-        checked[name] = value
-    return checked
 
 
 def frame_header(batch: Batch) -> Batch:

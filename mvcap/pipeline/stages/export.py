@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
+from mvcap.errors import shorten
 from mvcap.geometry.camera import Rig
 from mvcap.hand.model import (
     JOINT_NAMES,
@@ -17,6 +19,7 @@ from mvcap.hand.model import (
 )
 from mvcap.pipeline.stages.base import Stage, StageContext
 from mvcap.pipeline.stages.keypoints2d import DETECTIONS
+from mvcap.pipeline.stages.params import Param, ParameterError, check_file_name, file_name
 from mvcap.pipeline.stages.solve import STATE
 from mvcap.pipeline.topics import Batch
 
@@ -35,10 +38,16 @@ def csv_header() -> list[str]:
 
 
 class CsvExportStage(Stage):
-    """``hand.csv``: one row per frame (empty cells where the frame was not solved)."""
+    """``hand.csv``: one row per frame (empty cells where the frame was not solved).
+
+    Written atomically inside the run's (temporary) folder: rows go to a hidden ``.<filename>.part`` beside it,
+    renamed to ``filename`` by :meth:`finish`; ``filename`` is a plain name (:func:`check_file_name`), so the
+    file can neither leave the run folder nor replace another of its files.
+    """
 
     slot, method = "export", "csv"
-    defaults: ClassVar[dict[str, Any]] = {"filename": "hand.csv"}
+    # A plain name in the run folder: never a path out of it, nor another output's name (check_file_name).
+    defaults: ClassVar[dict[str, Param]] = {"filename": file_name("hand.csv")}
     reads = (STATE.topic, DETECTIONS.topic)
     writes = ()
 
@@ -53,7 +62,17 @@ class CsvExportStage(Stage):
     @property
     def path(self) -> Path:
         assert self.context.run_dir is not None
+        reason = check_file_name(self.params["filename"])  # checked by the declaration; kept where the file opens
+        if reason:
+            raise ParameterError(f"export.filename ({self.method}): {reason}, got {shorten(self.params['filename'])}")
         return self.context.run_dir / self.params["filename"]
+
+    @property
+    def _partial_path(self) -> Path:
+        return self.path.with_name(f".{self.path.name}.part")
+
+    def _open(self) -> io.TextIOBase:
+        return self._partial_path.open("x", encoding="utf-8", newline="")  # "x": never through an existing file
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
         state = inputs[STATE.topic]
@@ -69,7 +88,7 @@ class CsvExportStage(Stage):
                 row += [""] * (len(csv_header()) - 2)
             self._writer.writerow(row)
         if self._file is None:
-            self._file = self.path.open("w", encoding="utf-8", newline="")
+            self._file = self._open()
         self._file.write(self._buffer.getvalue())
         self._buffer.seek(0)
         self._buffer.truncate()
@@ -77,9 +96,10 @@ class CsvExportStage(Stage):
 
     def finish(self) -> None:
         if self._file is None:
-            self._file = self.path.open("w", encoding="utf-8", newline="")
+            self._file = self._open()
             self._file.write(self._buffer.getvalue())
         self._file.close()
+        os.replace(self._partial_path, self.path)
 
 
 def reprojection_rms(rig: Rig, keypoints: np.ndarray, detections: np.ndarray) -> np.ndarray:

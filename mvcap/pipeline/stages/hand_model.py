@@ -17,7 +17,8 @@ from mvcap.hand.model import (
     PALM_KEYPOINTS,
     HandModel,
 )
-from mvcap.pipeline.stages.base import ParameterError, SessionWideStage, Stage, StageContext
+from mvcap.pipeline.stages.base import SessionWideStage, Stage, StageContext
+from mvcap.pipeline.stages.params import Param, choice, flag, integer, number
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
@@ -65,8 +66,6 @@ class _HandModelStage(Stage):
     def __init__(self, params: Mapping[str, Any], context: StageContext,
                  operators: Mapping[str, Stage] | None = None) -> None:
         super().__init__(params, context, operators)
-        if self.params["side"] not in ("right", "left"):
-            raise ParameterError(f"hand_model.side must be 'right' or 'left', got {self.params['side']!r}")
         self._emitted = False
 
     def model(self) -> tuple[HandModel, np.ndarray]:
@@ -96,7 +95,12 @@ class MedianHandModelStage(_HandModelStage, SessionWideStage):
     """
 
     method = "median"
-    defaults: ClassVar[dict[str, Any]] = {"side": "right", "min_samples": 10, "couple_dip": True}
+    defaults: ClassVar[dict[str, Param]] = {
+        "side": choice("right", "right", "left"),
+        # Frames a length needs to be measured (a median of none is meaningless); at most a billion frames.
+        "min_samples": integer(10, 1, 1_000_000_000),
+        "couple_dip": flag(True),
+    }
 
     def __init__(self, params: Mapping[str, Any], context: StageContext,
                  operators: Mapping[str, Stage] | None = None) -> None:
@@ -140,7 +144,12 @@ class DefaultHandModelStage(_HandModelStage):
     """The generic adult model, scaled by ``scale`` (no measurement)."""
 
     method = "default"
-    defaults: ClassVar[dict[str, Any]] = {"side": "right", "scale": 1.0, "couple_dip": True}
+    defaults: ClassVar[dict[str, Param]] = {
+        "side": choice("right", "right", "left"),
+        # Relative to the generic adult hand: a child's is ~0.6; beyond 0.1-10 is a unit mistake (mm for m).
+        "scale": number(1.0, 0.1, 10.0),
+        "couple_dip": flag(True),
+    }
 
     def model(self) -> tuple[HandModel, np.ndarray]:
         generic = HandModel.default(side=self.params["side"], scale=self.params["scale"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -14,6 +15,7 @@ from mvcap.hand.model import (
 from mvcap.hand.objective import FitProblem
 from mvcap.pipeline.stages.base import IkOperator
 from mvcap.pipeline.stages.hand_model import HAND_MODEL
+from mvcap.pipeline.stages.params import Param, ParameterError, flag, integer, number
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Field, TopicSpec
 
@@ -41,7 +43,10 @@ class LmIkStage(IkOperator):
     """
 
     slot, method = "ik", "lm"
-    defaults: ClassVar[dict[str, Any]] = {"max_nfev": 100, "fingertips_only": False}
+    defaults: ClassVar[dict[str, Param]] = {
+        "max_nfev": integer(100, 1, 100_000),  # scipy's evaluations per fit: at least one, time-bounded
+        "fingertips_only": flag(False),
+    }
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (JOINTS,)
 
@@ -76,10 +81,24 @@ class GaIkStage(LmIkStage):
     """
 
     method = "ga"
-    defaults: ClassVar[dict[str, Any]] = {
-        "bits": 8, "population": 32, "generations": 40, "patience": 8, "elite": 2, "crossover_rate": 0.9,
-        "mutation_rate": None, "fingertips_only": False,
+    defaults: ClassVar[dict[str, Param]] = {
+        "bits": integer(8, 1, 20),  # per angle: ik_ga's kernel packs 4 angles of up to 20 bits in an int64
+        # Candidates per finger and generation: at least elite + 2 and the two seeds (check_together); the
+        # kernel holds a few arrays of population x 4 angles, and the time grows with population x generations.
+        "population": integer(32, 3, 4096),
+        "generations": integer(40, 0, 10_000),
+        "patience": integer(8, 1, 10_000),  # generations without progress before a finger stops
+        "elite": integer(2, 1, 4094),  # at least one: the best fitness never increases
+        "crossover_rate": number(0.9, 0.0, 1.0),  # probabilities
+        "mutation_rate": number(None, 0.0, 1.0),  # null: 1 / bits per finger
+        "fingertips_only": flag(False),
     }
+
+    @classmethod
+    def check_together(cls, params: Mapping[str, Any]) -> None:
+        if params["population"] < params["elite"] + 2:
+            raise ParameterError(f"{cls.slot}.population ({cls.method}) must be at least elite + 2 = "
+                                 f"{params['elite'] + 2} (the elite and two parents), got {params['population']}")
 
     def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
               seeds: np.ndarray, seed: int) -> np.ndarray:
@@ -97,7 +116,7 @@ class GaLmIkStage(GaIkStage):
     """L(R, T): the genetic algorithm's answer polished by the gradient method (off the GA's angle grid)."""
 
     method = "ga+lm"
-    defaults: ClassVar[dict[str, Any]] = GaIkStage.defaults | {"max_nfev": 100}
+    defaults: ClassVar[dict[str, Param]] = GaIkStage.defaults | {"max_nfev": LmIkStage.defaults["max_nfev"]}
 
     def solve(self, problem: FitProblem, rotation: np.ndarray, translation: np.ndarray, angles: np.ndarray,
               seeds: np.ndarray, seed: int) -> np.ndarray:

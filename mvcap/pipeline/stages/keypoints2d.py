@@ -10,7 +10,8 @@ import numpy as np
 
 from mvcap.errors import MvcapError
 from mvcap.geometry.triangulation import extrinsic_matrices, triangulate_dlt
-from mvcap.pipeline.stages.base import SESSION, ParameterError, Stage, StageContext, frame_header
+from mvcap.pipeline.stages.base import SESSION, Stage, StageContext, frame_header
+from mvcap.pipeline.stages.params import Param, choice, integer, number, text
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
 __all__ = [
@@ -34,7 +35,7 @@ class RecordedKeypointsStage(Stage):
     """2D keypoints as recorded in the session (``/<cam>/keypoints2d``), optionally score-filtered."""
 
     slot, method = "keypoints2d", "recorded"
-    defaults: ClassVar[dict[str, Any]] = {"min_score": 0.0}
+    defaults: ClassVar[dict[str, Param]] = {"min_score": number(0.0, 0.0, 1.0)}  # scores are in [0, 1]
     reads = (SESSION,)
     writes = (DETECTIONS,)
 
@@ -62,9 +63,16 @@ class MediapipeKeypointsStage(Stage):
     """
 
     slot, method = "keypoints2d", "mediapipe"
-    defaults: ClassVar[dict[str, Any]] = {
-        "hand": "right", "num_hands": 2, "min_detection_confidence": 0.5, "min_presence_confidence": 0.5,
-        "min_tracking_confidence": 0.5, "max_distance_px": 80.0, "lost_after": 5, "model": None,
+    defaults: ClassVar[dict[str, Param]] = {
+        "hand": choice("right", "right", "left"),
+        # Hands the landmarker looks for per image (at least the tracked one); its cost grows with the count.
+        "num_hands": integer(2, 1, 16),
+        "min_detection_confidence": number(0.5, 0.0, 1.0),  # MediaPipe's thresholds are probabilities
+        "min_presence_confidence": number(0.5, 0.0, 1.0),
+        "min_tracking_confidence": number(0.5, 0.0, 1.0),
+        "max_distance_px": number(80.0, 0.0, 1e6, low_open=True),  # a distance in the image: positive
+        "lost_after": integer(5, 0, 1_000_000),  # frames; an int64 frame counter compares with it
+        "model": text(None),  # path of the .task model file; null: the fetched one (`mvcap models fetch`)
     }
     reads = (SESSION,)
     writes = (DETECTIONS,)
@@ -73,8 +81,6 @@ class MediapipeKeypointsStage(Stage):
     def __init__(self, params: Mapping[str, Any], context: StageContext,
                  operators: Mapping[str, Stage] | None = None) -> None:
         super().__init__(params, context, operators)
-        if self.params["hand"] not in ("right", "left"):
-            raise ParameterError(f"keypoints2d (mediapipe): hand must be right or left, got {self.params['hand']!r}")
         self._detectors: list[Any] | None = None
         self._done = np.zeros(0, dtype=bool)  # frames whose detections are in the scratch file
         self._scratch: Any = None

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -11,6 +11,7 @@ from mvcap.geometry.rigid import fit_rigid
 from mvcap.hand.objective import FitProblem
 from mvcap.pipeline.stages.base import PoseOperator
 from mvcap.pipeline.stages.hand_model import HAND_MODEL
+from mvcap.pipeline.stages.params import Param, integer, number
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Field, TopicSpec
 
@@ -42,7 +43,8 @@ class LsPoseStage(PoseOperator):
     """
 
     slot, method = "pose", "ls"
-    defaults: ClassVar[dict[str, Any]] = {"refits": 3}
+    # Closed-form refits per G step (at least the one fit; each costs one SVD of 21 points).
+    defaults: ClassVar[dict[str, Param]] = {"refits": integer(3, 1, 1000)}
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (PALM_POSE,)
 
@@ -94,8 +96,15 @@ class LmsPoseStage(LsPoseStage):
     """
 
     method = "lms"
-    defaults: ClassVar[dict[str, Any]] = {"n_subsets": None, "outlier_fraction": 0.5, "confidence": 0.99,
-                                          "cutoff": 2.5, "refits": 3}
+    defaults: ClassVar[dict[str, Param]] = {
+        # Random triples per G step (null: from outlier_fraction and confidence); 21 points have only 1330
+        # distinct triples, and the draw holds every subset's residuals (S x 21 floats) in memory.
+        "n_subsets": integer(None, 1, 100_000),
+        "outlier_fraction": number(0.5, 0.0, 1.0, high_open=True),  # eps in [0, 1) (Rousseeuw & Leroy)
+        "confidence": number(0.99, 0.0, 1.0, low_open=True, high_open=True),  # P in (0, 1)
+        "cutoff": number(2.5, 0.0, 1e6, low_open=True),  # inlier gate in robust-scale units: positive
+        "refits": integer(3, 1, 1000),
+    }
 
     def fit(self, problem: FitProblem, angles: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
             seed: int) -> tuple[np.ndarray, np.ndarray]:

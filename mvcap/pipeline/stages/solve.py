@@ -29,6 +29,7 @@ from mvcap.hand.objective import FitProblem, unobserved_joints
 from mvcap.pipeline.stages.base import IkOperator, PoseOperator, Stage, StageContext, frame_header
 from mvcap.pipeline.stages.hand_model import HAND_MODEL, hand_model_from_batch
 from mvcap.pipeline.stages.ik import JOINTS
+from mvcap.pipeline.stages.params import Param, flag, integer, number
 from mvcap.pipeline.stages.pose import PALM_POSE
 from mvcap.pipeline.stages.triangulate import POINTS3D
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
@@ -110,9 +111,18 @@ class AlternatingSolveStage(Stage):
     """
 
     slot, method = "solve", "alternate"
-    defaults: ClassVar[dict[str, Any]] = {
-        "max_iterations": 15, "tolerance_mm": 0.2, "robust_radius_mm": 10.0, "prior_weight": 1e-4,
-        "min_palm_points": 3, "restart_after_unsolved": True, "restart_outliers": 3,
+    defaults: ClassVar[dict[str, Param]] = {
+        # G+L rounds per frame. Bounded by memory: each frame of a batch holds 2 * max_iterations + 2 error slots
+        # (/solve/iterations) and draws 4 * max_iterations + 2 step seeds; 1000 rounds is far past convergence
+        # (typically 2-5) and costs 64 frames x 2002 floats per batch.
+        "max_iterations": integer(15, 1, 1000),
+        "tolerance_mm": number(0.2, 0.0, 1000.0),  # the stopping threshold: a distance, non-negative
+        # The truncation radius c of e (null: plain least squares): a positive distance; a metre spans any hand.
+        "robust_radius_mm": number(10.0, 0.0, 1000.0, low_open=True, nullable=True),
+        "prior_weight": number(1e-4, 0.0, 1e6),  # lambda of the prior, m^2/rad^2: non-negative
+        "min_palm_points": integer(3, 3, 6),  # a rigid pose needs 3 points; the palm has 6 keypoints
+        "restart_after_unsolved": flag(True),
+        "restart_outliers": integer(3, 1, 21, nullable=True),  # keypoints left out (null: never restart)
     }
     reads = (POINTS3D.topic, HAND_MODEL.topic)
     writes = (STATE, ITERATIONS, PALM_POSE, JOINTS)

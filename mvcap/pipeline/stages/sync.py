@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from mvcap.pipeline.stages.base import SESSION, Stage, frame_header
+from mvcap.pipeline.stages.params import Param, number
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
 __all__ = [
@@ -33,7 +34,11 @@ class SyncStage(Stage):
     """
 
     slot, method = "sync", "time"
-    defaults: ClassVar[dict[str, Any]] = {"tolerance_ms": None}
+    defaults: ClassVar[dict[str, Param]] = {
+        # The grouping window after a frame's first message (null: half the frame period). A minute is far beyond
+        # any camera's frame period, and the window in ns stays an int64; a wider one only merges frames.
+        "tolerance_ms": number(None, 0.0, 60_000.0),
+    }
     reads = (SESSION,)
     writes = (SYNC_FRAMES,)
 

@@ -10,6 +10,7 @@ import numpy as np
 from mvcap.geometry.triangulation import extrinsic_matrices, reprojection_errors, triangulate_dlt
 from mvcap.pipeline.stages.base import Stage, frame_header
 from mvcap.pipeline.stages.keypoints2d import DETECTIONS
+from mvcap.pipeline.stages.params import Param, flag, integer, number
 from mvcap.pipeline.stages.undistort import NORMALIZED
 from mvcap.pipeline.topics import Batch, Field, TopicSpec
 
@@ -54,7 +55,8 @@ class DltTriangulateStage(_TriangulateStage):
     """Linear (DLT) triangulation over all views of every keypoint, the least-squares baseline."""
 
     method = "dlt"
-    defaults: ClassVar[dict[str, Any]] = {"min_views": 2}
+    # At least two rays meet in a point; 256 views is beyond any rig (a larger count only leaves every point NaN).
+    defaults: ClassVar[dict[str, Param]] = {"min_views": integer(2, 2, 256)}
     reads = (NORMALIZED.topic, DETECTIONS.topic)
 
     def process(self, inputs: Mapping[str, Batch]) -> dict[str, Batch]:
@@ -85,8 +87,14 @@ class RobustTriangulateStage(_TriangulateStage):
     """
 
     method = "robust"
-    defaults: ClassVar[dict[str, Any]] = {
-        "threshold_px": None, "noise_px": 1.0, "min_views": 2, "max_pairs": 28, "refine": True,
+    defaults: ClassVar[dict[str, Param]] = {
+        # Pixel distances: positive (null gate: 6.07 noise_px); 10^6 px is far beyond any image.
+        "threshold_px": number(None, 0.0, 1e6, low_open=True),
+        "noise_px": number(1.0, 0.0, 1e6, low_open=True),
+        "min_views": integer(2, 2, 256),  # as for dlt
+        # Hypotheses per point; the work is bounded by the rig's pairs anyway (32640 = all pairs of 256 cameras).
+        "max_pairs": integer(28, 1, 32_640),
+        "refine": flag(True),
     }
     reads = (DETECTIONS.topic,)
 
