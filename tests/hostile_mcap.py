@@ -39,8 +39,9 @@ def rewrite_mcap(source: Path, target: Path, edit: MessageEdit | None = None,
 
 
 def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mvcap.cli", *args], capture_output=True, text=True, timeout=600,
-                          cwd=cwd)
+    """``mvcap -q ARGS`` (warnings and errors only on stderr, so an error is the one line there)."""
+    return subprocess.run([sys.executable, "-m", "mvcap.cli", "-q", *args], capture_output=True, text=True,
+                          timeout=600, cwd=cwd)
 
 
 def assert_one_line_error(result: subprocess.CompletedProcess, *fragments: str, code: int = 2) -> str:

@@ -161,20 +161,15 @@ class TopicSpec:
                 if f.kind == "float":
                     array = np.full(shape, np.nan)
                     for i, v in enumerate(values):
-                        row = np.array(_none_to_nan(v), dtype=np.float64)
-                        if row.ndim != len(shape) - 1 or any(n != d for n, d, declared in
-                                                             zip(row.shape, shape[1:], f.shape, strict=True)
-                                                             if declared != "*"):
-                            raise ValueError(f"{f.name} has shape {row.shape}, not {_shape_text(f, n_cameras)}")
+                        row = _checked_row(np.array(_none_to_nan(v), dtype=np.float64), f, shape, n_cameras)
                         if np.isinf(row).any():
                             raise ValueError(f"{f.name} holds an infinite number")
                         array[(i, *(slice(0, n) for n in row.shape))] = row  # scalar fields too
                 else:
                     if f.kind == "bool" and not all(_all_bool(v) for v in values):
                         raise ValueError(f"{f.name} must hold true or false")
-                    array = np.array(values, dtype=_DTYPES[f.kind])
-                    if array.shape != shape:
-                        raise ValueError(f"{f.name} has shape {array.shape[1:]}, not {_shape_text(f, n_cameras)}")
+                    rows = [_checked_row(np.array(v, dtype=_DTYPES[f.kind]), f, shape, n_cameras) for v in values]
+                    array = np.array(rows, dtype=_DTYPES[f.kind]).reshape(shape)
                 out[f.name] = array
             if self.per_camera_names and any(len(m["cameras"]) != n_cameras for m in messages):
                 raise ValueError(f"a message names other than the run's {n_cameras} cameras")
@@ -184,8 +179,16 @@ class TopicSpec:
         return out
 
 
+def _checked_row(row: np.ndarray, spec: Field, shape: tuple[int, ...], n_cameras: int) -> np.ndarray:
+    """One message's field, of the declared per-frame shape (``shape[1:]``; ``"*"`` dimensions may be shorter)."""
+    if row.ndim != len(shape) - 1 or any(n != d for n, d, declared in zip(row.shape, shape[1:], spec.shape,
+                                                                           strict=True) if declared != "*"):
+        raise ValueError(f"{spec.name} has shape {row.shape}, not {_shape_text(spec, n_cameras)}")
+    return row
+
+
 def _shape_text(spec: Field, n_cameras: int) -> str:
-    return "(" + ", ".join(str(n_cameras) if d == "C" else str(d) for d in spec.shape) + ")"
+    return str(tuple(n_cameras if d == "C" else d for d in spec.shape))  # as numpy prints shapes: (21,), (21, 3)
 
 
 def _all_bool(values: Any) -> bool:
