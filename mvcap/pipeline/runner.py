@@ -491,7 +491,9 @@ def _write_manifest(out: Path, source: RunInput, rig: Rig, pipeline: Pipeline, s
         "wall_time_s": round(summary.wall_time_s, 3),
         "stage_wall_time_s": summary.stage_time_s,
         "stage_summaries": summary.stage_summaries,
-        "outputs": ["run.mcap", "hand.csv", "layout.json", "run.log", "manifest.yaml"],
+        # The CSV under its (plain, checked) export.filename, when the pipeline exports one.
+        "outputs": ["run.mcap", *(str(s.params["filename"]) for s in pipeline.stages if s.slot == "export"),
+                    "layout.json", "run.log", "manifest.yaml"],
     }
     (out / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False), encoding="utf-8")
 
