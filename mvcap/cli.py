@@ -34,7 +34,7 @@ from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from mvcap import __version__  # noqa: E402
-from mvcap.errors import MvcapError  # noqa: E402
+from mvcap.errors import MvcapError, shorten  # noqa: E402
 
 log = logging.getLogger("mvcap.cli")
 
@@ -324,6 +324,11 @@ def _process_one(session: Path, run_dir: Path | None, args: argparse.Namespace, 
                                show_progress, camera_topics=_camera_topics(args))
     except MvcapError as exc:
         return RunSummary(str(session), run_dir or default_run_dir(session), error=str(exc))
+    except Exception as exc:  # a bug, not the user's mistake: still one row, and the other sessions still run
+        log.debug("%s: internal error", session, exc_info=True)
+        return RunSummary(str(session), run_dir or default_run_dir(session),
+                          error=f"internal error ({type(exc).__name__}: {shorten(str(exc), repr_=False)}); "
+                          "please report it (-v shows the traceback)")
 
 
 def _camera_topics(args: argparse.Namespace) -> dict[str, str] | None:
@@ -361,6 +366,9 @@ def _run_process(args: argparse.Namespace) -> int:
     names = [s.stem for s in sessions]
     if len(set(names)) != len(names):
         raise MvcapError("several sessions share a file name; their run folders would collide")
+    if args.pipeline is not None:
+        # The one definition every session runs: a mistake in it (or in --set) is one line, before any work.
+        _pipeline_for(sessions[0], args)
     parent = args.output or Path("runs")
     jobs = [(s, parent / s.stem, args, False) for s in sessions]
     with _claim([(run_dir, "run") for _, run_dir, _, _ in jobs], inputs, args.force):
@@ -375,11 +383,17 @@ def _process_batch(jobs: Sequence[tuple], n_jobs: int) -> int:
     else:
         from concurrent.futures import ProcessPoolExecutor
 
+        from mvcap.pipeline.runner import RunSummary
+
         with ProcessPoolExecutor(max_workers=n_jobs) as pool:
             futures = [pool.submit(_process_one, *job) for job in jobs]
             summaries = []
-            for future in futures:
-                summary = future.result()
+            for job, future in zip(jobs, futures, strict=True):
+                try:
+                    summary = future.result()
+                except Exception as exc:  # the worker died (e.g. killed for memory): that session's row
+                    summary = RunSummary(str(job[0]), job[1], error=f"worker failed ({type(exc).__name__}: "
+                                         f"{shorten(str(exc), repr_=False)})")
                 log.info("%s", summary)
                 summaries.append(summary)
     print(_summary_table(summaries, time.perf_counter() - started))
@@ -389,7 +403,7 @@ def _process_batch(jobs: Sequence[tuple], n_jobs: int) -> int:
 def _summary_table(summaries: Sequence, wall_s: float) -> str:
     rows = [("session", "frames solved", "status", "time s")]
     for s in summaries:
-        status = "FAILED: " + s.error if s.error else "up to date" if s.skipped else (
+        status = "FAILED: " + _one_line(s.error, 500) if s.error else "up to date" if s.skipped else (
             "interrupted" if s.interrupted else "ok")
         rows.append((s.session, f"{s.frames_solved}/{s.frames_total}" if not (s.error or s.skipped) else "-",
                      status, f"{s.wall_time_s:.1f}"))
@@ -655,6 +669,12 @@ def _interrupted(exc: BaseException) -> bool:
     return False
 
 
+def _one_line(message: str, limit: int = 2000) -> str:
+    """An error message as one line of bounded length (its values are shortened where made; this is the net)."""
+    line = " ".join(message.splitlines())
+    return line if len(line) <= limit else f"{line[: limit // 2]} ... {line[-limit // 2:]}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mvcap`` console script; returns the exit code."""
     previous = None
@@ -694,7 +714,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         return handler(args)
     except MvcapError as exc:
-        print(f"mvcap: error: {exc}", file=sys.stderr)
+        print(f"mvcap: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into e.g. `head`, which closed it: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
