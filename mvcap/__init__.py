@@ -26,8 +26,10 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 # OpenCV reads its decoded-image pixel limit once, when cv2 is imported: make it mvcap's (files.MAX_IMAGE_PIXELS,
 # tests/test_limits.py checks they agree) so that formats whose headers mvcap does not parse (TIFF, WebP, ...)
-# are bounded too (docs/limits.md). A value the user set wins.
-os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(2**25))
+# are bounded too (docs/limits.md). A number the user set wins; an empty or other value, which makes OpenCV abort
+# at import, is replaced.
+if not os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", "").strip().isdigit():  # unset, or a value OpenCV would abort on
+    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(2**25)
 
 #: Public name -> the module that defines it.
 _ENTRY_POINTS = {

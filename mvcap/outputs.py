@@ -16,6 +16,8 @@ Before any work, a command *claims* its outputs (:func:`claim_outputs`):
 
 Outputs are written into a temporary sibling and renamed (:mod:`mvcap.files`, :func:`temporary_dir`,
 :func:`replace_dir`): a folder being replaced is moved aside only once the new one is complete.
+
+May import: :mod:`mvcap.errors` and :mod:`mvcap.files` (its bounded YAML parser).
 """
 
 from __future__ import annotations
@@ -31,9 +33,8 @@ import tomllib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
-import yaml
-
 from mvcap.errors import MvcapError
+from mvcap.files import parse_yaml
 
 __all__ = [
     "KINDS",
@@ -77,8 +78,8 @@ def _yaml_mapping(path: Path) -> dict | None:
     if text is None:
         return None
     try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError:
+        document = parse_yaml(text, str(path))  # bounded like every YAML a user gives (docs/limits.md)
+    except MvcapError:
         return None
     return document if isinstance(document, dict) else None
 

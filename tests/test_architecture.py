@@ -12,7 +12,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mvcap"
 #: Rank of each layer; a module may import modules of a lower rank, or of its own sub-package.
 LAYERS: dict[str, int] = {
     "errors": 0,
-    "files": 1, "outputs": 1, "progress": 1, "validate": 1,
+    "files": 1, "progress": 1, "validate": 1,
+    "outputs": 1.5,  # the output rules read earlier outputs with files' bounded parsers
     "geometry": 2,
     "hand": 3,
     "formats": 4,

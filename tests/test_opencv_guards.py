@@ -311,7 +311,7 @@ def test_cli_import_videos_that_are_not_videos(tmp_path: Path) -> None:
     for name in ("cam0", "cam1", "cam2", "cam3"):
         (tmp_path / f"{name}.mp4").write_bytes(b"not a video" * 100)
     result = _run("import", "videos", str(tmp_path), "--calib", str(REPO / "calib" / "sample_rig_truth.yaml"),
-                  "-o", str(tmp_path / "session.mcap"), "--fps", "30")
+                  "-o", str(tmp_path.parent / f"{tmp_path.name}-session.mcap"), "--fps", "30")
     _one_error_line(result, ".mp4")
 
 

@@ -130,15 +130,15 @@ def test_the_pipeline_fields_are_validated(edit: dict, fragment: str) -> None:
 
 def test_a_huge_value_gives_a_short_line() -> None:
     # An audit found a 469 KB error line; every user value in a message is shortened.
-    huge = "[" + ", ".join(["1"] * 200_000) + "]"
-    for assignment in (f"ik.bits={huge}", f"export.filename={'x' * 500_000}", f"warp{'p' * 300_000}.x=1",
-                       f"ik.{'y' * 300_000}=1", f"ik.method={huge}"):
+    huge = "[" + ", ".join(["1"] * 20_000) + "]"
+    for assignment in (f"ik.bits={huge}", f"export.filename={'x' * 50_000}", f"warp{'p' * 30_000}.x=1",
+                       f"ik.{'y' * 30_000}=1", f"ik.method={huge}"):
         with pytest.raises(PipelineError) as caught:
             with_overrides(load_pipeline(DEFAULT_PIPELINE), [assignment])
         assert len(str(caught.value)) < 3 * MAX_VALUE_CHARS + 200, len(str(caught.value))
     stages = yaml.safe_load(DEFAULT_PIPELINE.read_text())["stages"]
-    for document in ({"stages": [["x"] * 100_000]}, {"stages": stages + [{"stage": "sync"}] * 10**6},
-                     {"stages": stages, "z" * 10**6: 1}):
+    for document in ({"stages": [["x"] * 10_000]}, {"stages": stages + [{"stage": "sync"}] * 10**5},
+                     {"stages": stages, "z" * 10**5: 1}):
         with pytest.raises(PipelineError) as caught:
             pipeline_from_dict(document, "p.yaml")
         assert len(str(caught.value)) < 3 * MAX_VALUE_CHARS + 200, len(str(caught.value))

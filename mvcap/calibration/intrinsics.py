@@ -38,6 +38,8 @@ log = logging.getLogger("mvcap.calibration.calibrate")
 # Intrinsics: most views used per camera (chosen for coverage), the fewest accepted.
 _MAX_INTRINSIC_VIEWS = 40
 _MIN_INTRINSIC_VIEWS = 4
+#: The rejection reason of a view whose corners fix no board pose.
+_NO_POSE = "no board pose fits its corners"
 
 
 # Views whose per-view RMS exceeds this multiple of the median are dropped once (blur, misdetections).
@@ -487,6 +489,11 @@ def calibrate_intrinsics(
     ----------
     Zhang 2000 (see the module references); OpenCV ``calibrateCamera``.
     """
+    # A view whose corners fix no pose (all at one pixel, on one line) is out before any fit: it cannot help, and
+    # cv2.calibrateCamera iterates for tens of seconds on it before its error rejects it.
+    posable = [view for view in views if not corners_fix_no_pose(view.pixels)]
+    no_pose = {view.frame: _NO_POSE for view in views if corners_fix_no_pose(view.pixels)}
+    views = posable
     if len(views) < _MIN_INTRINSIC_VIEWS:
         raise CalibrationInputError(
             f"camera {name}: only {len(views)} usable board views, intrinsics need at least {_MIN_INTRINSIC_VIEWS} "
@@ -498,10 +505,11 @@ def calibrate_intrinsics(
     k3_free, holdout, (rms, K, dist, per_view) = _choose_k3(board, selected, image_size, seed)
     median = float(np.median(per_view))
     too_high = per_view > _REJECT_FACTOR * median
-    rejected: dict[int, str] = {}
+    rejected: dict[int, str] = dict(no_pose)
     dropped: dict[int, int] = {}
     if too_high.any() and len(selected) - int(too_high.sum()) >= _MIN_INTRINSIC_VIEWS:
-        selected, rejected, dropped = _clean_high_views(board, selected, per_view, too_high, median, K, dist, name)
+        selected, cleaned, dropped = _clean_high_views(board, selected, per_view, too_high, median, K, dist, name)
+        rejected |= cleaned
         rms, K, dist, per_view = _calibrate(board, selected, image_size, k3_free, start=(K, dist))
     coverage = np.sum([_cell_histogram(view.pixels, image_size) for view in selected], axis=0)
     camera = Camera(name, image_size, K, dist if k3_free else dist[:4], rms_px=rms)
@@ -561,7 +569,7 @@ def _clean_high_views(
         cleaned = _without_outlier_corners(board, view, K, dist, _REJECT_FACTOR * median) if high else view
         if cleaned is None:
             rejected[view.frame] = (
-                "no board pose fits its corners" if not math.isfinite(error)
+                _NO_POSE if not math.isfinite(error)
                 else f"per-view RMS {error:.3g} px > {_REJECT_FACTOR:g} x median {median:.3g} px"
             )
             continue

@@ -17,7 +17,7 @@ from typing import Any
 import yaml
 
 from mvcap.errors import MvcapError, shorten
-from mvcap.files import read_yaml
+from mvcap.files import parse_yaml, read_yaml
 from mvcap.formats.session import Session
 from mvcap.pipeline.stages import (
     SESSION,
@@ -205,8 +205,8 @@ def with_overrides(pipeline: Pipeline, assignments: Iterable[str], source: str =
             raise PipelineError(f"{source} {quoted}: the pipeline has no stage {shorten(slot)} "
                                 f"(stages: {', '.join(e['stage'] for e in document['stages'])})")
         try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError as exc:
+            value = parse_yaml(raw, f"{source} {quoted}")
+        except MvcapError as exc:
             raise PipelineError(f"{source} {quoted}: cannot parse the value") from exc
         if name == "method":
             entries[0]["method"] = value

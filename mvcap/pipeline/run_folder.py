@@ -5,9 +5,9 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-import yaml
-
 from mvcap import __version__
+from mvcap.errors import MvcapError
+from mvcap.files import read_yaml
 from mvcap.outputs import replace_dir, temporary_dir
 from mvcap.pipeline.definition import Pipeline
 
@@ -37,8 +37,8 @@ def run_is_up_to_date(run_dir: Path, input_hash: str, pipeline: Pipeline) -> boo
     if not manifest.is_file():
         return False
     try:
-        document = yaml.safe_load(manifest.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError):
+        document = read_yaml(manifest, "run manifest")  # bounded: the folder may hold anything (docs/limits.md)
+    except MvcapError:
         return False
     return (isinstance(document, dict) and document.get("input_sha256") == input_hash
             and document.get("config_hash") == pipeline.config_hash
