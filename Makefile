@@ -50,7 +50,7 @@ sample-check: $(BIN)/mvcap
 # wheel in a fresh venv outside the checkout, on every supported CPython found here).
 test: $(VENV)/.test-extras
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 	.ci/other_cpu.sh $(BIN)/python
 	.ci/wheel_smoke_all.sh
 
