@@ -26,6 +26,7 @@ if __name__ == "__main__" or sys.argv[0].rsplit("/", 1)[-1] == "mvcap":
 
 import argparse  # noqa: E402 (after the early signal handlers, on purpose)
 import contextlib  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import os  # noqa: E402
@@ -231,6 +232,7 @@ def _add_simulate_boards(subparsers: argparse._SubParsersAction) -> None:
 
 def _run_simulate_boards(args: argparse.Namespace) -> int:
     from mvcap.calibration.board import SAMPLE_BOARD, load_board
+    from mvcap.outputs import discard_dir, replace_dir, temporary_dir
     from mvcap.progress import log_to_file
     from mvcap.sim.boards import render_boards
 
@@ -240,13 +242,20 @@ def _run_simulate_boards(args: argparse.Namespace) -> int:
         board = load_board(args.board) if args.board else SAMPLE_BOARD
         with log_to_file(log_path):
             log.info("mvcap %s simulate-boards -> %s", __version__, args.output)
-            summary = render_boards(
-                args.output, rig, board, n_poses=args.poses, seed=args.seed,
-                noise_sigma=args.noise, blur_sigma=args.blur, image_format=args.format, quality=args.quality,
-                invert=args.invert, mirror=args.mirror, min_visible_fraction=args.min_visible,
-                max_tilt_deg=args.max_tilt, rig_source=str(args.rig), overwrite=args.force,
-            )
-    print(summary)
+            # Rendered into a temporary sibling, renamed when complete: a killed run leaves no half data set.
+            temporary = temporary_dir(args.output)
+            try:
+                summary = render_boards(
+                    temporary, rig, board, n_poses=args.poses, seed=args.seed,
+                    noise_sigma=args.noise, blur_sigma=args.blur, image_format=args.format, quality=args.quality,
+                    invert=args.invert, mirror=args.mirror, min_visible_fraction=args.min_visible,
+                    max_tilt_deg=args.max_tilt, rig_source=str(args.rig),
+                )
+                replace_dir(temporary, args.output)
+            except BaseException:
+                discard_dir(temporary)
+                raise
+    print(dataclasses.replace(summary, out_dir=args.output))
     return 0
 
 

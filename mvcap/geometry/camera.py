@@ -1,33 +1,11 @@
-"""Pinhole cameras with OpenCV distortion, rigs of named cameras, and their calibration files.
+"""Pinhole cameras with OpenCV distortion, and rigs of named cameras.
 
 Convention (OpenCV): a world point ``x_world`` (metres) maps to camera coordinates
 ``x_cam = R @ x_world + t``; the camera looks along +z, x right, y down (the optical frame).
 
 Distortion coefficients follow OpenCV's order ``k1 k2 p1 p2 [k3 [k4 k5 k6]]``: 4 or 5 values
-("plumb_bob") or 8 (the rational model).
-
-Calibration files
------------------
-mvcap's own YAML (``calib/*.yaml``)::
-
-    units: m
-    cameras:
-      cam0:
-        image_size: [1280, 720]      # width, height in pixels
-        K: [[fx, s, cx], [0, fy, cy], [0, 0, 1]]
-        dist: [k1, k2, p1, p2, k3]   # or 8 rational coefficients
-        R: [[...], [...], [...]]     # world -> camera rotation
-        t: [tx, ty, tz]              # world -> camera translation, metres
-        rms_px: 0.31                 # optional
-
-Floats are written with Python's shortest round-trip representation, so reading a written file gives
-back the identical numbers.
-
-anipose ``calibration.toml`` (also used by FreeMoCap and Pose2Sim): one ``[cam_N]`` table per camera
-with ``name``, ``size`` (width, height), ``matrix``, ``distortions``, ``rotation`` (a Rodrigues vector)
-and ``translation``. anipose stores the translation in whatever unit the calibration board was
-measured in (millimetres for most anipose and FreeMoCap projects, metres for Pose2Sim), and the file
-does not say which; :func:`load_anipose` therefore takes the unit explicitly.
+("plumb_bob") or 8 (the rational model). The calibration files that hold them are read and written by
+:mod:`mvcap.formats.rig_io`.
 """
 
 from __future__ import annotations
