@@ -14,10 +14,35 @@ then :mod:`mvcap.calibration`, :mod:`mvcap.detection` and :mod:`mvcap.viz`, then
 
 from __future__ import annotations
 
-import importlib
-import os
-from importlib.metadata import PackageNotFoundError, version
-from typing import Any
+import itertools
+import signal
+import sys
+
+#: Signals that arrived while the ``mvcap`` command loads its modules; the CLI's main then exits 130 before any
+#: work. Installed here, the first of mvcap's code to run, so the window without a handler is only the
+#: interpreter's own start-up (run as the command only: importing mvcap elsewhere leaves signals alone).
+EARLY_SIGNALS: list[int] = []
+
+
+def early_signal(signum: int, frame: object) -> None:
+    EARLY_SIGNALS.append(signum)
+
+
+def _run_as_command() -> bool:
+    arguments = getattr(sys, "orig_argv", sys.argv)  # python -m mvcap.cli: sys.argv[0] is "-m" while importing
+    as_module = any(a == "-m" and b in ("mvcap", "mvcap.cli") for a, b in itertools.pairwise(arguments))
+    return as_module or sys.argv[0].rsplit("/", 1)[-1] == "mvcap"
+
+
+if _run_as_command():
+    for _signum in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(_signum) is not signal.SIG_IGN:  # ignored (a background job): stays ignored
+            signal.signal(_signum, early_signal)
+
+import importlib  # noqa: E402 (after the early signal handlers, on purpose)
+import os  # noqa: E402
+from importlib.metadata import PackageNotFoundError, version  # noqa: E402
+from typing import Any  # noqa: E402
 
 try:
     __version__ = version("mvcap")

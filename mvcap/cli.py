@@ -7,35 +7,22 @@ with exit code 2; an interrupt exits with 130.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import dataclasses
+import json
+import logging
+import os
 import signal
 import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
-#: Signals that arrived while the command loads its modules (run as the ``mvcap`` command only: importing this
-#: module elsewhere leaves the signal handling alone); :func:`main` then exits 130 before any work.
-_EARLY_SIGNALS: list[int] = []
-
-
-def _early(signum: int, frame: object) -> None:
-    _EARLY_SIGNALS.append(signum)
-
-
-if __name__ == "__main__" or sys.argv[0].rsplit("/", 1)[-1] == "mvcap":
-    for _signum in (signal.SIGINT, signal.SIGTERM):
-        if signal.getsignal(_signum) is not signal.SIG_IGN:  # ignored (a background job): stays ignored
-            signal.signal(_signum, _early)
-
-import argparse  # noqa: E402 (after the early signal handlers, on purpose)
-import contextlib  # noqa: E402
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-import logging  # noqa: E402
-import os  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from mvcap import __version__  # noqa: E402
-from mvcap.errors import MvcapError, shorten  # noqa: E402
+from mvcap import EARLY_SIGNALS as _EARLY_SIGNALS
+from mvcap import __version__
+from mvcap import early_signal as _early
+from mvcap.errors import MvcapError, shorten
 
 log = logging.getLogger("mvcap.cli")
 
