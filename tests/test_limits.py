@@ -188,6 +188,29 @@ def test_oversized_message(tmp_path: Path) -> None:
     _refused(result, peak, "big.mcap", "limit")
 
 
+def _empty_entities(path: Path, count: int) -> None:
+    """A SceneUpdate of ``count`` empty entities: 2 bytes of wire each, zstd-compressed to a few KB in all."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from mvcap.formats.mcap_io import McapWriter
+
+    update = SceneUpdate()
+    for _ in range(count):
+        update.entities.add()
+    with McapWriter(path) as writer:
+        writer.write_protobuf("/hand/scene", update, 1)
+
+
+@pytest.mark.parametrize("count", [400_000, 3_000_000])
+def test_protobuf_sub_message_bomb(tmp_path: Path, count: int) -> None:
+    """Empty sub-messages cost ~2.7 KB each as a comparable tree: 400,000 in a 7 KB file took 1.1 GB in a diff."""
+    path = tmp_path / "bomb.mcap"
+    _empty_entities(path, count)
+    assert path.stat().st_size < 1_000_000
+    result, peak = _mvcap("diff", path, path, cwd=tmp_path)
+    _refused(result, peak, "sub-messages" if count < 2_000_000 else "limit")
+
+
 def test_calibration_values_checked_at_read() -> None:
     def rig(**changes: object) -> dict:
         camera = {**_camera(), **changes}

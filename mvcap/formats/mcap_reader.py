@@ -36,8 +36,10 @@ from mvcap.formats.mcap_records import (
     _FOOTER_RECORD_SIZE,
     _MESSAGE_HEADER,
     _RECORD_HEADER,
+    BULK_PROTOBUF_SCHEMAS,
     MAGIC,
     MAX_JSON_MESSAGE_BYTES,
+    MAX_PROTOBUF_MESSAGE_BYTES,
     MAX_RECORD_BYTES,
     _Block,
     _Corrupt,
@@ -570,6 +572,12 @@ class McapReader:
             raise McapFormatError(
                 f"{self.path}: the JSON message on {channel.topic!r} at log time {message.log_time} has "
                 f"{len(message.data)} bytes, more than the {MAX_JSON_MESSAGE_BYTES}-byte limit (docs/limits.md)"
+            )
+        if (channel.message_encoding == "protobuf" and len(message.data) > MAX_PROTOBUF_MESSAGE_BYTES
+                and (schema is None or schema.name not in BULK_PROTOBUF_SCHEMAS)):
+            raise McapFormatError(
+                f"{self.path}: the protobuf message on {channel.topic!r} at log time {message.log_time} has "
+                f"{len(message.data)} bytes, more than the {MAX_PROTOBUF_MESSAGE_BYTES}-byte limit (docs/limits.md)"
             )
         try:
             return decoder(message.data)

@@ -24,7 +24,14 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Message, Metadata, Schema
 
-__all__ = ["MAGIC", "MAX_JSON_MESSAGE_BYTES", "MAX_MESSAGE_BYTES", "MAX_RECORD_BYTES"]
+__all__ = [
+    "BULK_PROTOBUF_SCHEMAS",
+    "MAGIC",
+    "MAX_JSON_MESSAGE_BYTES",
+    "MAX_MESSAGE_BYTES",
+    "MAX_PROTOBUF_MESSAGE_BYTES",
+    "MAX_RECORD_BYTES",
+]
 
 #: Largest record (or decompressed chunk) the reader loads into memory, bytes. Writers close a chunk at about
 #: 1 MiB (rosbag2: 768 KiB), or after one message larger than that, so a chunk is at most a little over the
@@ -36,6 +43,13 @@ MAX_MESSAGE_BYTES = 64 * 2**20
 #: Largest JSON message decoded, bytes: mvcap's JSON messages (keypoints, points, stage outputs) are a few KB
 #: per frame, and ``json`` needs up to ~20 bytes of memory per byte of input (``[[],[],...]``).
 MAX_JSON_MESSAGE_BYTES = 16 * 2**20
+#: Largest protobuf message decoded unless its schema carries bulk bytes (images, point clouds), bytes: two
+#: bytes of wire can be an empty sub-message that costs ~100 bytes decoded (a 7 KB file held 400,000 of them),
+#: while mvcap's own scenes, annotations and transforms are at most a few hundred KB.
+MAX_PROTOBUF_MESSAGE_BYTES = 4 * 2**20
+#: Schemas whose messages are mostly one bytes field, read up to MAX_MESSAGE_BYTES.
+BULK_PROTOBUF_SCHEMAS = frozenset({"foxglove.CompressedImage", "foxglove.RawImage", "foxglove.PointCloud",
+                                   "foxglove.CompressedVideo"})
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, length of the record body
 _MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time

@@ -13,18 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mvcap.errors import MvcapError
 from mvcap.formats.mcap_io import McapReader
 from mvcap.pipeline.diff.matching import _Pairing, _scan_files, _TopicPlan
-from mvcap.pipeline.diff.report import DiffReport, SchemaInfo, TopicDiff
+from mvcap.pipeline.diff.report import DiffError, DiffReport, SchemaInfo, TopicDiff
 
 __all__ = ["DiffError", "diff_files"]
 
 log = logging.getLogger("mvcap.pipeline.diff")
 
 
-class DiffError(MvcapError):
-    """Bad arguments of :func:`diff_files` (topic globs, tolerance); one line naming the option."""
 
 
 def _tolerance(value: object, option: str) -> float:

@@ -10,17 +10,24 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from mvcap.errors import MvcapError
 from mvcap.pipeline.diff.statistics import MEDIAN_RELATIVE_ERROR
 
 __all__ = [
     "MAX_EXAMPLES",
     "MAX_LISTED_KEYS",
+    "DiffError",
     "DiffReport",
     "LeafDifference",
     "SchemaInfo",
     "TopicDiff",
     "format_report",
 ]
+
+
+class DiffError(MvcapError):
+    """Bad arguments of :func:`diff_files` (topic globs, tolerance); one line naming the option."""
+
 
 #: Keys listed per topic for "only in A", "only in B" and "differing" (the counts are always complete).
 MAX_LISTED_KEYS = 20

@@ -24,8 +24,11 @@ from google.protobuf.message import Message as ProtobufMessage
 
 from mvcap.errors import MvcapError
 from mvcap.files import check_image
-from mvcap.pipeline.diff.report import _json_float
+from mvcap.pipeline.diff.report import DiffError, _json_float
 
+#: Most sub-messages compared in one protobuf message: each costs ~2.7 KB as a comparable tree, so this bounds a
+#: message's tree near 300 MB; mvcap's largest (a calibration's board scene) holds a few thousand.
+MAX_MESSAGE_ELEMENTS = 100_000
 _EXACT_FLOAT_INT = 2**53  # integers up to this magnitude convert to float64 without rounding
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _ABSENT = object()  # a field missing on one side of a pair
@@ -81,6 +84,7 @@ class _ProtobufConverter:
 
     def __init__(self, keep_images: bool = False) -> None:
         self._plans: dict[Descriptor, list[tuple[str, bool, bool, int, Any]]] = {}
+        self._budget = 0  # sub-messages still allowed in the message being converted
         self.keep_images = keep_images  # CompressedImage data as _Image (decodable), not only its digest
 
     def _plan(self, descriptor: Descriptor) -> list[tuple[str, bool, bool, int, Any]]:
@@ -114,6 +118,7 @@ class _ProtobufConverter:
 
     def convert(self, message: ProtobufMessage) -> dict[str, Any]:
         """The message as a dict; unset fields with presence are left out, map keys sorted."""
+        self._budget = MAX_MESSAGE_ELEMENTS
         result: dict[str, Any] = {}
         if self.keep_images and message.DESCRIPTOR.full_name == "foxglove.CompressedImage":
             result = self._convert_fields(message)
@@ -140,7 +145,11 @@ class _ProtobufConverter:
 
     def _value(self, kind: int, extra: Any, value: Any) -> Any:
         if kind == self._MESSAGE:
-            return self.convert(value)
+            self._budget -= 1
+            if self._budget < 0:
+                raise DiffError(f"a message holds more than {MAX_MESSAGE_ELEMENTS} sub-messages "
+                                f"({value.DESCRIPTOR.full_name}): too many to compare (docs/limits.md)")
+            return self._convert_fields(value)
         if kind == self._BYTES:
             return _Blob.of(value)
         if kind == self._ENUM:
