@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # A real install, as a user gets it: build the sdist and the wheel, install the wheel into a fresh venv outside
 # the checkout, and run every command from a temporary folder (issue 12). Usage: .ci/wheel_smoke.sh [PYTHON]
+# [--quick]; --quick (the other Pythons in CI, for time) stops after simulate, info, process, replay and diff.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${1:-python3}
+QUICK=${2:-}
 CHECKOUT=$PWD
 BEFORE=$(git status --porcelain --untracked-files=all 2>/dev/null || true)
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/mvcap-wheel.XXXXXX")
@@ -28,6 +30,12 @@ cp "$CHECKOUT/calib/sample_rig_truth.yaml" rig.yaml
 "$M" process s.mcap -o r
 "$M" replay r/run.mcap --stage ik -o r2
 "$M" diff r/run.mcap r2/run.mcap --topics '/solve/*' --atol 1e-9
+if [ "$QUICK" = --quick ]; then
+    set +x
+    test -s r/hand.csv
+    echo "wheel smoke test (quick): passed (sdist and wheel built; simulate, info, process, replay, diff)"
+    exit 0
+fi
 "$M" simulate-boards boards --rig rig.yaml --poses 12 --seed 3
 "$M" calibrate boards -o calib/rig.yaml --export-anipose anipose.toml
 "$M" import calib anipose.toml --unit m -o imported.yaml

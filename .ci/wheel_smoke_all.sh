@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The wheel smoke test (.ci/wheel_smoke.sh) on every supported CPython this machine has (README, "Python").
+# The wheel smoke test (.ci/wheel_smoke.sh) on every supported CPython this machine has (README, "Python"):
+# every command on the first, the core ones (--quick) on the others.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 found=0
@@ -18,7 +19,8 @@ for version in 3.11 3.12 3.13; do
     if [ -n "$python" ]; then
         found=$((found + 1))
         echo "wheel smoke test on $("$python" --version)"
-        .ci/wheel_smoke.sh "$python"
+        # Every command on the first Python found, the core commands on the others (CI's 15 minutes).
+        .ci/wheel_smoke.sh "$python" "$([ "$found" -gt 1 ] && echo --quick)"
     else
         echo "wheel smoke test: python$version not found here: skipped"
     fi
