@@ -399,7 +399,7 @@ def _process_batch(jobs: Sequence[tuple], n_jobs: int) -> int:
 def _summary_table(summaries: Sequence, wall_s: float) -> str:
     rows = [("session", "frames solved", "status", "time s")]
     for s in summaries:
-        status = "FAILED: " + _one_line(s.error, 500) if s.error else "up to date" if s.skipped else (
+        status = "FAILED: " + shorten(s.error, 500, repr_=False) if s.error else "up to date" if s.skipped else (
             "interrupted" if s.interrupted else "ok")
         rows.append((s.session, f"{s.frames_solved}/{s.frames_total}" if not (s.error or s.skipped) else "-",
                      status, f"{s.wall_time_s:.1f}"))
@@ -665,12 +665,6 @@ def _interrupted(exc: BaseException) -> bool:
     return False
 
 
-def _one_line(message: str, limit: int = 2000) -> str:
-    """An error message as one line of bounded length (its values are shortened where made; this is the net)."""
-    line = " ".join(message.splitlines())
-    return line if len(line) <= limit else f"{line[: limit // 2]} ... {line[-limit // 2:]}"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mvcap`` console script; returns the exit code."""
     previous = None
@@ -710,7 +704,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         return handler(args)
     except MvcapError as exc:
-        print(f"mvcap: error: {_one_line(str(exc))}", file=sys.stderr)
+        print(f"mvcap: error: {shorten(str(exc), 2000, repr_=False)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into e.g. `head`, which closed it: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
